@@ -4,7 +4,7 @@ Frames used across nbx-edge:
 
 - map frame, NED (default): x north, y east, z down, metres; what MAVLink LOCAL_* gives.
 - map frame, ENU: x east, y north, z up.
-- body FRD: x forward, y right, z down (MAVLink body frame).
+- body FRD: x forward, y right, z down (MAVLink body frame); body FLU (ROS) pairs with ENU.
 - camera optical: x right, y down, z forward (pinhole convention, depth along +z).
 - network frame: y up (ShapeNet convention the NeuralBlox nets were trained on), gravity along -y.
   From ENU: (x_net, y_net, z_net) = (east, up, -north).
@@ -22,6 +22,8 @@ MAP_FRAMES = ("ned", "enu")
 # Rotation parts, 3x3.
 R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 R_NET_ENU = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+# Body FLU (ROS, used with ENU) <-> body FRD (MAVLink, used with NED); self-inverse.
+R_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 # Body FRD -> camera optical for a forward-looking camera (camera z = body x, camera x = body y,
 # camera y = body z); R_BODY_CAM maps optical vectors into FRD.
 R_BODY_CAM_FORWARD = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
