@@ -1,0 +1,282 @@
+"""NeuralMap: the growing voxel map (hash of voxel key -> slot) with latents and decoded occupancy.
+
+Storage (numpy arrays, usable from numba):
+- hash table ``table_keys`` / ``table_slots`` (open addressing, linear probing, load <= 1/2);
+- per slot (every allocated voxel): ``slot_keys`` int64, ``qstate`` uint8 (what queries see:
+  VOXEL_UNKNOWN, VOXEL_FREE, VOXEL_DECODED), ``hit`` bool (its cube held measured points),
+  ``dense`` int32 (index into the dense arrays, -1 if never encoded);
+- per dense entry (encoded voxels only): ``latent_sum`` float32 [128,6,6,6] (float32: the parity
+  target needs 1.5e-6 on the sum; float16 would halve 110 KB/voxel at ~1e-3 error), ``count``
+  int32 (N_v), ``dirty`` bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024,
+  rounded up towards occupied: error < 1e-3, 2 bytes per node), ``block_max`` int16 [nb,nb,nb]
+  (max of each 5^3 node block) and ``voxel_max`` int16.
+
+Tri-state (architecture.md §5, paper Sec. 3.3): a key not in the table is unknown; a voxel
+allocated as observed (crossed by sensor rays, no points) with N_v = 0 is free; a voxel whose cube
+held points but that was never encoded (below the 5% threshold), or that is encoded but not yet
+decoded for the first time, stays unknown (conservative: measured surface is never called free);
+a decoded voxel is free per node where P_occ < tau_occ, occupied elsewhere.
+
+Threading: one writer (Edge holds its integrate lock) mutates latents freely; everything queries
+read (table, qstate, dense, logits, block_max, voxel_max) changes only inside ``publish``/
+``allocate``, which the caller runs under the query lock. New slots start as VOXEL_UNKNOWN, which
+queries cannot tell from an absent key, so allocation never exposes partial state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+LATENT_SHAPE = (128, 6, 6, 6)
+BLOCK = 5  # nodes per summary block edge
+LOGIT_SCALE = 1024  # decoded logits are stored as int16 multiples of 1/1024 (|logit| <= 32)
+
+VOXEL_UNKNOWN = np.uint8(0)
+VOXEL_FREE = np.uint8(1)
+VOXEL_DECODED = np.uint8(2)
+
+EMPTY_KEY = np.int64(-1)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _hash(key, mask):
+    h = key * np.int64(-7046029254386353131)
+    return (h ^ (h >> np.int64(29))) & mask
+
+
+@njit(cache=True, nogil=True)
+def hash_lookup(table_keys, table_slots, key):
+    """Slot of key, or -1."""
+    mask = table_keys.shape[0] - 1
+    idx = _hash(key, mask)
+    while True:
+        k = table_keys[idx]
+        if k == key:
+            return table_slots[idx]
+        if k == EMPTY_KEY:
+            return -1
+        idx = (idx + 1) & mask
+
+
+@njit(cache=True, nogil=True)
+def hash_insert(table_keys, table_slots, key, slot):
+    """Insert key -> slot (key must be absent and the table not full)."""
+    mask = table_keys.shape[0] - 1
+    idx = _hash(key, mask)
+    while table_keys[idx] != EMPTY_KEY:
+        idx = (idx + 1) & mask
+    table_slots[idx] = slot
+    table_keys[idx] = key
+
+
+@njit(cache=True, nogil=True)
+def lookup_many(table_keys, table_slots, keys):
+    out = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        out[i] = hash_lookup(table_keys, table_slots, keys[i])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _rehash(slot_keys, n_slots, capacity):
+    table_keys = np.full(capacity, EMPTY_KEY)
+    table_slots = np.full(capacity, np.int32(-1))
+    for s in range(n_slots):
+        hash_insert(table_keys, table_slots, slot_keys[s], np.int32(s))
+    return table_keys, table_slots
+
+
+@njit(cache=True, nogil=True)
+def _insert_new(table_keys, table_slots, slot_keys, keys, n_slots):
+    """Insert the absent keys of `keys`; returns the new slot count."""
+    for i in range(keys.shape[0]):
+        if hash_lookup(table_keys, table_slots, keys[i]) < 0:
+            slot_keys[n_slots] = keys[i]
+            hash_insert(table_keys, table_slots, keys[i], np.int32(n_slots))
+            n_slots += 1
+    return n_slots
+
+
+def quantize_logits(logits: np.ndarray) -> np.ndarray:
+    """float32 logits -> int16 fixed point (1/LOGIT_SCALE), rounded up (towards occupied), clipped."""
+    q = np.ceil(np.asarray(logits, np.float32) * np.float32(LOGIT_SCALE))
+    return np.clip(q, -32767, 32767).astype(np.int16)
+
+
+def quantized_threshold(logit_tau: float) -> int:
+    """Integer threshold: a stored node q is free iff q < quantized_threshold(logit(tau_occ))."""
+    return int(np.ceil(logit_tau * LOGIT_SCALE))
+
+
+@njit(cache=True, nogil=True)
+def block_summary(logits, nb):
+    """Per-voxel block maxima [B,nb,nb,nb] and voxel maxima [B] (int16) of logits [B,n,n,n] int16."""
+    B, n = logits.shape[0], logits.shape[1]
+    bm = np.full((B, nb, nb, nb), np.int16(-32768))
+    vm = np.full(B, np.int16(-32768))
+    for b in range(B):
+        for x in range(n):
+            for y in range(n):
+                for z in range(n):
+                    v = logits[b, x, y, z]
+                    bx, by, bz = x // BLOCK, y // BLOCK, z // BLOCK
+                    if v > bm[b, bx, by, bz]:
+                        bm[b, bx, by, bz] = v
+                    if v > vm[b]:
+                        vm[b] = v
+    return bm, vm
+
+
+@njit(cache=True, nogil=True)
+def _publish_states(qstate, hit, dense, hit_slots, observed_slots):
+    for s in hit_slots:
+        hit[s] = True
+        if qstate[s] == VOXEL_FREE:
+            qstate[s] = VOXEL_UNKNOWN
+    for s in observed_slots:
+        if qstate[s] == VOXEL_UNKNOWN and not hit[s] and dense[s] < 0:
+            qstate[s] = VOXEL_FREE
+
+
+class NeuralMap:
+    """Voxel hash map; see the module docstring for layout, tri-state and threading rules."""
+
+    def __init__(self, queries_per_axis: int = 25, capacity: int = 1024, dense_capacity: int = 64):
+        self.n = int(queries_per_axis)
+        self.nb = -(-self.n // BLOCK)
+        self.n_slots = 0
+        self.n_dense = 0
+        self.slot_keys = np.empty(capacity, np.int64)
+        self.qstate = np.zeros(capacity, np.uint8)
+        self.hit = np.zeros(capacity, np.bool_)
+        self.dense = np.full(capacity, -1, np.int32)
+        self.table_keys, self.table_slots = _rehash(self.slot_keys, 0, _pow2(2 * capacity))
+        self.dense_keys = np.empty(dense_capacity, np.int64)
+        self.latent_sum = np.zeros((dense_capacity, *LATENT_SHAPE), np.float32)
+        self.count = np.zeros(dense_capacity, np.int32)
+        self.dirty = np.zeros(dense_capacity, np.bool_)
+        self.logits = np.zeros((dense_capacity, self.n, self.n, self.n), np.int16)
+        self.block_max = np.zeros((dense_capacity, self.nb, self.nb, self.nb), np.int16)
+        self.voxel_max = np.full(dense_capacity, 32767, np.int16)
+
+    # --- lookup ---------------------------------------------------------------------------------
+    def slots_of(self, keys: np.ndarray) -> np.ndarray:
+        """Slots [K] int64 of keys [K] (-1 where absent)."""
+        return lookup_many(self.table_keys, self.table_slots, np.ascontiguousarray(keys, np.int64))
+
+    def query_arrays(self) -> tuple:
+        """The arrays queries read, as one tuple (take it under the query lock)."""
+        return (self.table_keys, self.table_slots, self.qstate, self.dense, self.logits,
+                self.block_max, self.voxel_max)
+
+    # --- allocation (caller holds the query lock) -----------------------------------------------
+    def allocate(self, keys: np.ndarray) -> np.ndarray:
+        """Ensure every key has a slot (new ones VOXEL_UNKNOWN); returns their slots."""
+        keys = np.ascontiguousarray(keys, np.int64)
+        need = self.n_slots + keys.shape[0]
+        if need > self.slot_keys.shape[0]:
+            self._grow_slots(need)
+        if 2 * need > self.table_keys.shape[0]:
+            self.table_keys, self.table_slots = _rehash(self.slot_keys, self.n_slots, _pow2(4 * need))
+        self.n_slots = _insert_new(self.table_keys, self.table_slots, self.slot_keys, keys, self.n_slots)
+        return self.slots_of(keys)
+
+    def allocate_dense(self, slots: np.ndarray) -> np.ndarray:
+        """Ensure slots have latent storage; returns their dense indices."""
+        new = [s for s in slots if self.dense[s] < 0]
+        need = self.n_dense + len(new)
+        if need > self.dense_keys.shape[0]:
+            self._grow_dense(need)
+        for s in new:
+            d = self.n_dense
+            self.dense_keys[d] = self.slot_keys[s]
+            self.latent_sum[d] = 0.0
+            self.count[d] = 0
+            self.dirty[d] = False
+            self.voxel_max[d] = 32767
+            self.dense[s] = d
+            self.n_dense += 1
+        return self.dense[slots].astype(np.int64)
+
+    def _grow_slots(self, need):
+        cap = max(need, 2 * self.slot_keys.shape[0])
+        self.slot_keys = _resized(self.slot_keys, cap)
+        self.qstate = _resized(self.qstate, cap)
+        self.hit = _resized(self.hit, cap)
+        self.dense = _resized(self.dense, cap, fill=-1)
+
+    def _grow_dense(self, need):
+        cap = max(need, 2 * self.dense_keys.shape[0])
+        self.dense_keys = _resized(self.dense_keys, cap)
+        self.latent_sum = _resized(self.latent_sum, cap)
+        self.count = _resized(self.count, cap)
+        self.dirty = _resized(self.dirty, cap)
+        self.logits = _resized(self.logits, cap)
+        self.block_max = _resized(self.block_max, cap)
+        self.voxel_max = _resized(self.voxel_max, cap, fill=32767)
+
+    # --- writer side ----------------------------------------------------------------------------
+    def accumulate(self, dense_idx: np.ndarray, latents: np.ndarray) -> None:
+        """latent_sum[d] += z, count[d] += 1, dirty[d] = True (writer only; no query reads these)."""
+        self.latent_sum[dense_idx] += latents
+        self.count[dense_idx] += 1
+        self.dirty[dense_idx] = True
+
+    def dirty_dense(self, limit: int = 0) -> np.ndarray:
+        """Dense indices of dirty voxels (at most `limit` if > 0, oldest-index first)."""
+        d = np.flatnonzero(self.dirty[: self.n_dense])
+        return d[:limit] if limit > 0 else d
+
+    def latent_mean(self, dense_idx: np.ndarray) -> np.ndarray:
+        """latent_sum / count [B,128,6,6,6] float32."""
+        return self.latent_sum[dense_idx] / self.count[dense_idx].astype(np.float32)[:, None, None, None, None]
+
+    # --- publication (caller holds the query lock) ----------------------------------------------
+    def publish(self, hit_slots=None, observed_slots=None, dense_idx=None, logits_q=None,
+                block_max=None, voxel_max=None) -> None:
+        """Make one frame's effect visible: hits, observed free voxels, decoded grids."""
+        if dense_idx is not None and len(dense_idx):
+            self.logits[dense_idx] = logits_q
+            self.block_max[dense_idx] = block_max
+            self.voxel_max[dense_idx] = voxel_max
+            self.dirty[dense_idx] = False
+            slots = self.slots_of(self.dense_keys[dense_idx])
+            self.qstate[slots] = VOXEL_DECODED
+        empty = np.empty(0, np.int64)
+        _publish_states(self.qstate, self.hit, self.dense,
+                        empty if hit_slots is None else np.asarray(hit_slots, np.int64),
+                        empty if observed_slots is None else np.asarray(observed_slots, np.int64))
+
+    # --- introspection --------------------------------------------------------------------------
+    def state_counts(self) -> dict:
+        q = self.qstate[: self.n_slots]
+        return {"voxels_allocated": int(self.n_slots), "voxels_encoded": int(self.n_dense),
+                "voxels_free": int(np.count_nonzero(q == VOXEL_FREE)),
+                "voxels_decoded": int(np.count_nonzero(q == VOXEL_DECODED)),
+                "voxels_unknown": int(np.count_nonzero(q == VOXEL_UNKNOWN)),
+                "voxels_dirty": int(np.count_nonzero(self.dirty[: self.n_dense]))}
+
+    def bytes_per_encoded_voxel(self) -> int:
+        """Storage of one encoded voxel (latent sum, count, flags, decoded grid, summaries)."""
+        return int(self.latent_sum[0].nbytes + self.logits[0].nbytes + self.block_max[0].nbytes
+                   + self.voxel_max[0].nbytes + 4 + 1 + 8)
+
+    def nbytes(self) -> int:
+        """Bytes in use (allocated slots and dense entries; table at its capacity)."""
+        per_slot = 8 + 1 + 1 + 4
+        return int(self.n_slots * per_slot + self.n_dense * self.bytes_per_encoded_voxel()
+                   + self.table_keys.nbytes + self.table_slots.nbytes)
+
+
+def _pow2(n: int) -> int:
+    p = 1
+    while p < n:
+        p *= 2
+    return p
+
+
+def _resized(a: np.ndarray, cap: int, fill=0) -> np.ndarray:
+    out = np.full((cap, *a.shape[1:]), fill, a.dtype)
+    out[: a.shape[0]] = a
+    return out
