@@ -1,0 +1,383 @@
+"""Local query service for planners in another process, and its client ``connect(address)``.
+
+``nbx-edge run --serve ADDRESS`` answers ``is_free``, ``is_free_batch`` and ``occupancy`` from
+the live map. Addresses: ``unix:PATH`` or a plain path (Unix socket, created mode 0600, the
+default) or ``tcp:HOST:PORT`` with HOST a loopback address (127.0.0.1, ::1, localhost; other
+hosts are refused).
+
+Wire protocol (both directions, any number of messages per connection): a 4-byte big-endian
+unsigned length L (1 <= L <= 64 MiB), then L bytes of UTF-8 JSON.
+  request:  {"id": <int>, "method": "is_free" | "is_free_batch" | "occupancy" | "stats" | "ping",
+             "params": {...}}
+  response: {"id": <same>, "result": ...} or {"id": ..., "error": {"code": C, "message": M}}
+  C is one of "bad_request", "too_large", "unknown_method", "internal".
+Arrays travel as {"__ndarray__": {"dtype": "<f8", "shape": [...], "data": <base64 of the bytes>}}
+(dtypes <f8, <f4, <i8, |u1, |b1), so answers are bit-identical to the in-process ``Edge``.
+params: is_free {"segment": [2,3], "radius": float, "unknown_is_free": bool};
+is_free_batch {"segments": [N,2,3], ...}; occupancy {"points": [N,3]} -> [probability, state].
+No pickle, no code execution; a malformed message gets an error and the connection stays usable
+(unless its length prefix was over the limit, which closes it).
+"""
+
+from __future__ import annotations
+
+import base64
+import ipaddress
+import json
+import logging
+import os
+import socket
+import socketserver
+import struct
+import threading
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MAX_MESSAGE_BYTES = 64 << 20
+MAX_POINTS = 2_000_000
+DTYPES = {"<f8", "<f4", "<i8", "|u1", "|b1"}
+_LEN = struct.Struct(">I")
+
+
+class ServiceError(RuntimeError):
+    """An error answer from the service (``code`` names the kind)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+
+
+class BadRequest(ValueError):
+    pass
+
+
+# -- encoding ---------------------------------------------------------------------------------------
+def encode_array(a: np.ndarray) -> dict:
+    a = np.asarray(a)
+    if a.dtype == np.bool_:
+        dt = "|b1"
+    else:
+        a = a.astype(a.dtype.newbyteorder("<"), copy=False)
+        dt = a.dtype.str
+    if dt not in DTYPES:
+        a, dt = a.astype("<f8"), "<f8"
+    return {"__ndarray__": {"dtype": dt, "shape": list(a.shape), "data": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}}
+
+
+def decode_array(obj, name: str) -> np.ndarray:
+    """Array from the wire form (or a nested list of numbers); BadRequest naming ``name``."""
+    if isinstance(obj, dict) and "__ndarray__" in obj:
+        d = obj["__ndarray__"]
+        if not isinstance(d, dict) or d.get("dtype") not in DTYPES:
+            raise BadRequest(f"{name}: dtype must be one of {sorted(DTYPES)}")
+        shape = d.get("shape")
+        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape) or len(shape) > 4:
+            raise BadRequest(f"{name}: shape must be a list of at most 4 non-negative integers")
+        try:
+            raw = base64.b64decode(d.get("data", ""), validate=True)
+        except (ValueError, TypeError) as e:
+            raise BadRequest(f"{name}: data is not base64 ({e})") from None
+        dt = np.dtype(d["dtype"])
+        if len(raw) != int(np.prod(shape)) * dt.itemsize:
+            raise BadRequest(f"{name}: {len(raw)} bytes do not match shape {shape} of {d['dtype']}")
+        return np.frombuffer(raw, dtype=dt).reshape(shape).astype(dt.newbyteorder("="))
+    try:
+        return np.asarray(obj, dtype=np.float64)
+    except (ValueError, TypeError):
+        raise BadRequest(f"{name}: not an array of numbers") from None
+
+
+def _encode(value):
+    if isinstance(value, np.ndarray):
+        return encode_array(value)
+    if isinstance(value, (tuple, list)):
+        return [_encode(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _encode(v) for k, v in value.items()}
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _decode(value):
+    if isinstance(value, dict) and "__ndarray__" in value:
+        return decode_array(value, "result")
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    return value
+
+
+def send_message(sock: socket.socket, obj) -> None:
+    body = json.dumps(_encode(obj), separators=(",", ":"), allow_nan=True).encode()
+    if len(body) > MAX_MESSAGE_BYTES:
+        raise ValueError(f"message of {len(body)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
+    sock.sendall(_LEN.pack(len(body)) + body)
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+    chunks, got = [], 0
+    while got < n:
+        c = sock.recv(min(n - got, 1 << 20))
+        if not c:
+            if got == 0:
+                return None
+            raise ConnectionError("connection closed inside a message")
+        chunks.append(c)
+        got += len(c)
+    return b"".join(chunks)
+
+
+def recv_message(sock: socket.socket, max_bytes: int = MAX_MESSAGE_BYTES):
+    """Next JSON message, None at a clean end of stream. Raises ValueError for a bad length."""
+    head = _recv_exact(sock, 4)
+    if head is None:
+        return None
+    (n,) = _LEN.unpack(head)
+    if n == 0 or n > max_bytes:
+        raise OverflowError(f"message length {n} outside 1..{max_bytes}")
+    return json.loads(_recv_exact(sock, n))
+
+
+# -- addresses ----------------------------------------------------------------------------------
+def default_address() -> str:
+    base = os.environ.get("XDG_RUNTIME_DIR") or "/tmp"
+    return f"unix:{os.path.join(base, f'nbx-edge-{os.getuid()}.sock')}"
+
+
+def parse_address(address: str) -> tuple[str, object]:
+    """("unix", path) or ("tcp", (host, port)); ValueError for non-loopback TCP or a bad form."""
+    if address.startswith("tcp:"):
+        host, sep, port = address[4:].rpartition(":")
+        if not sep or not port.isdigit() or not 0 <= int(port) < 65536:
+            raise ValueError(f"TCP address must be tcp:HOST:PORT, got {address!r}")
+        host = host.strip("[]")
+        if host != "localhost":
+            try:
+                ip = ipaddress.ip_address(host)
+            except ValueError:
+                raise ValueError(f"TCP host must be a loopback address, got {host!r}") from None
+            if not ip.is_loopback:
+                raise ValueError(f"refusing to serve on non-loopback address {host!r} (use 127.0.0.1 or ::1)")
+        return "tcp", (host, int(port))
+    path = address[5:] if address.startswith("unix:") else address
+    if not path:
+        raise ValueError("empty Unix socket path")
+    return "unix", path
+
+
+# -- server -------------------------------------------------------------------------------------
+class _Handler(socketserver.BaseRequestHandler):
+    def handle(self) -> None:
+        service: QueryService = self.server.service  # type: ignore[attr-defined]
+        sock = self.request
+        while True:
+            try:
+                req = recv_message(sock, service.max_message_bytes)
+            except OverflowError as e:
+                send_message(sock, {"id": None, "error": {"code": "too_large", "message": str(e)}})
+                return
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                send_message(sock, {"id": None, "error": {"code": "bad_request", "message": f"not JSON: {e}"}})
+                continue
+            except (ConnectionError, OSError):
+                return
+            if req is None:
+                return
+            send_message(sock, service.answer(req))
+
+
+class QueryService:
+    """Serves an Edge-like object (``is_free``, ``is_free_batch``, ``occupancy``, ``stats``)."""
+
+    def __init__(self, edge, address: str | None = None, max_message_bytes: int = MAX_MESSAGE_BYTES,
+                 max_points: int = MAX_POINTS):
+        self.edge = edge
+        self.address = address or default_address()
+        self.kind, self.target = parse_address(self.address)
+        self.max_message_bytes, self.max_points = max_message_bytes, max_points
+        self.requests = 0
+        self.errors = 0
+        self.latency_s = 0.0  # of the last request
+        self._server: socketserver.BaseServer | None = None
+        self._thread: threading.Thread | None = None
+
+    def answer(self, req) -> dict:
+        rid = req.get("id") if isinstance(req, dict) else None
+        t0 = time.perf_counter()
+        try:
+            if not isinstance(req, dict) or not isinstance(req.get("method"), str):
+                raise BadRequest("a request is an object with a string 'method'")
+            params = req.get("params") or {}
+            if not isinstance(params, dict):
+                raise BadRequest("'params' must be an object")
+            result = self._dispatch(req["method"], params)
+            out = {"id": rid, "result": result}
+        except BadRequest as e:
+            out = {"id": rid, "error": {"code": "bad_request", "message": str(e)}}
+        except KeyError as e:
+            out = {"id": rid, "error": {"code": "unknown_method", "message": str(e.args[0])}}
+        except ValueError as e:  # the map's own validation (shapes, non-finite values)
+            out = {"id": rid, "error": {"code": "bad_request", "message": str(e)}}
+        except Exception as e:  # noqa: BLE001 - answer, never crash the service
+            log.exception("query failed")
+            out = {"id": rid, "error": {"code": "internal", "message": f"{type(e).__name__}: {e}"}}
+        self.requests += 1
+        self.errors += "error" in out
+        self.latency_s = time.perf_counter() - t0
+        return out
+
+    def _array(self, params: dict, name: str, tail: tuple) -> np.ndarray:
+        """params[name] as float64 [N, *tail]."""
+        if name not in params:
+            raise BadRequest(f"missing parameter {name!r}")
+        a = decode_array(params[name], name)
+        if a.ndim != len(tail) + 1 or a.shape[1:] != tail:
+            want = "x".join(["N"] + [str(s) for s in tail])
+            raise BadRequest(f"{name} must have shape [{want}], got {list(a.shape)}")
+        if a.size // 3 > self.max_points:
+            raise BadRequest(f"{name}: more than {self.max_points} points in one request")
+        if a.dtype.kind not in "fiu":
+            raise BadRequest(f"{name} must hold numbers, got dtype {a.dtype}")
+        return a.astype(np.float64, copy=False)
+
+    @staticmethod
+    def _options(params: dict) -> dict:
+        radius = params.get("radius", 0.0)
+        if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not np.isfinite(radius) or radius < 0:
+            raise BadRequest(f"radius must be a finite number >= 0, got {radius!r}")
+        uif = params.get("unknown_is_free", False)
+        if not isinstance(uif, bool):
+            raise BadRequest(f"unknown_is_free must be true or false, got {uif!r}")
+        extra = set(params) - {"segment", "segments", "points", "radius", "unknown_is_free"}
+        if extra:
+            raise BadRequest(f"unknown parameters {sorted(extra)}")
+        return {"radius": float(radius), "unknown_is_free": uif}
+
+    def _dispatch(self, method: str, params: dict):
+        if method == "ping":
+            return "pong"
+        if method == "stats":
+            return self.edge.stats()
+        if method == "is_free":
+            seg = self._array(params, "segment", (3,))
+            if seg.shape != (2, 3):
+                raise BadRequest(f"segment must have shape [2x3], got {list(seg.shape)}")
+            return bool(self.edge.is_free(seg, **self._options(params)))
+        if method == "is_free_batch":
+            seg = self._array(params, "segments", (2, 3))
+            return np.asarray(self.edge.is_free_batch(seg, **self._options(params)), dtype=bool)
+        if method == "occupancy":
+            pts = self._array(params, "points", (3,))
+            if set(params) - {"points"}:
+                raise BadRequest(f"unknown parameters {sorted(set(params) - {'points'})}")
+            prob, state = self.edge.occupancy(pts)
+            return [np.asarray(prob), np.asarray(state)]
+        raise KeyError(f"unknown method {method!r} (is_free, is_free_batch, occupancy, stats, ping)")
+
+    def start(self) -> "QueryService":
+        if self.kind == "unix":
+            path = self.target
+            if os.path.exists(path):
+                probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                try:
+                    probe.connect(path)
+                    raise OSError(f"{path} is in use by a running service")
+                except (ConnectionRefusedError, FileNotFoundError):
+                    os.unlink(path)  # stale socket of a dead process
+                finally:
+                    probe.close()
+            old = os.umask(0o177)
+            try:
+                server = socketserver.ThreadingUnixStreamServer(path, _Handler)
+            finally:
+                os.umask(old)
+            os.chmod(path, 0o600)
+        else:
+            host, port = self.target
+            family = socket.AF_INET6 if ":" in host else socket.AF_INET
+
+            class _TCP(socketserver.ThreadingTCPServer):
+                address_family = family
+                allow_reuse_address = True
+
+            server = _TCP((host, port), _Handler)
+            self.address = f"tcp:{host}:{server.server_address[1]}"
+        server.daemon_threads = True
+        server.service = self  # type: ignore[attr-defined]
+        self._server = server
+        self._thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, name="query-service", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if self._server is None:
+            return
+        self._server.shutdown()
+        self._server.server_close()
+        if self.kind == "unix" and os.path.exists(self.target):
+            os.unlink(self.target)
+        self._server = None
+
+
+# -- client ------------------------------------------------------------------------------------
+class EdgeClient:
+    """Remote twin of ``Edge``'s query API; one connection, safe to share between threads."""
+
+    def __init__(self, address: str, timeout_s: float = 10.0):
+        kind, target = parse_address(address)
+        if kind == "unix":
+            self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        else:
+            self.sock = socket.socket(socket.AF_INET6 if ":" in target[0] else socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout_s)
+        self.sock.connect(target)
+        self.address = address
+        self._id = 0
+        self._lock = threading.Lock()
+
+    def call(self, method: str, **params):
+        with self._lock:
+            self._id += 1
+            send_message(self.sock, {"id": self._id, "method": method, "params": params})
+            resp = recv_message(self.sock)
+        if resp is None:
+            raise ConnectionError(f"service at {self.address} closed the connection")
+        if "error" in resp:
+            raise ServiceError(resp["error"].get("code", "internal"), resp["error"].get("message", ""))
+        return _decode(resp["result"])
+
+    def is_free(self, segment, radius: float = 0.0, unknown_is_free: bool = False) -> bool:
+        """Segment [2,3] (map frame, m): True iff everything within ``radius`` of it is known free."""
+        return self.call("is_free", segment=np.asarray(segment, dtype=np.float64), radius=float(radius), unknown_is_free=bool(unknown_is_free))
+
+    def is_free_batch(self, segments, radius: float = 0.0, unknown_is_free: bool = False) -> np.ndarray:
+        """Segments [N,2,3] -> bool [N]."""
+        return self.call("is_free_batch", segments=np.asarray(segments, dtype=np.float64), radius=float(radius), unknown_is_free=bool(unknown_is_free))
+
+    def occupancy(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Points [N,3] -> (probability [N], state [N])."""
+        prob, state = self.call("occupancy", points=np.asarray(points, dtype=np.float64))
+        return prob, state
+
+    def stats(self) -> dict:
+        return self.call("stats")
+
+    def ping(self) -> bool:
+        return self.call("ping") == "pong"
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def connect(address: str | None = None, timeout_s: float = 10.0) -> EdgeClient:
+    """Client for a running ``nbx-edge run --serve`` (default address: :func:`default_address`)."""
+    return EdgeClient(address or default_address(), timeout_s)
