@@ -1,0 +1,291 @@
+"""Virtual pinhole depth camera: ray casting against a scene's primitives (numba).
+
+Pixel (u, v) looks along d = ((u - cx)/fx, (v - cy)/fy, 1) in the camera optical frame
+(x right, y down, z forward), so a hit at t along d has depth z = t, which back-projects
+with the usual x = (u - cx) z / fx. Acceleration: each primitive's oriented bounding box is
+clipped to the near plane and projected; its screen rectangle bins it into 16x16 pixel
+tiles, front to back by its nearest depth, and a pixel stops testing once the next
+primitive cannot be nearer than its current hit.
+
+Sensor model (render): depth noise with sigma = sigma_base_m + sigma_quad_per_m * z^2,
+disparity quantisation (structured-light sub-pixel steps), millimetre quantisation, dropouts at
+grazing incidence, random dropouts, no return below depth_min_m or beyond depth_max_m (0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from nbx_edge.intrinsics import PRIMESENSE, Intrinsics
+from nbx_edge.sim.primitives import BOX, SPHERE, prim_normal, prim_ray
+
+_Z_NEAR_M = 1e-3
+_BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+_BOX_EDGES = np.array([[i, j] for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1], dtype=np.int64)
+
+
+@njit(cache=True)
+def _to_camera(kinds, params, obbs, R, t):
+    """Primitive params and OBBs [P,15] moved into the camera frame (x_cam = R x + t)."""
+    P = kinds.shape[0]
+    pc = params.copy()
+    oc = obbs.copy()
+    for i in range(P):
+        if kinds[i] == BOX:
+            pc[i, 0:3] = R @ params[i, 0:3] + t
+            pc[i, 6:15] = (R @ params[i, 6:15].reshape(3, 3)).ravel()
+        else:
+            pc[i, 0:3] = R @ params[i, 0:3] + t
+            if kinds[i] != SPHERE:
+                pc[i, 3:6] = R @ params[i, 3:6] + t
+        oc[i, 0:3] = R @ obbs[i, 0:3] + t
+        oc[i, 6:15] = (R @ obbs[i, 6:15].reshape(3, 3)).ravel()
+    return pc, oc
+
+
+@njit(cache=True)
+def _screen_bounds(obbs_cam, corners, edges, fx, fy, cx, cy, W, H):
+    """Per primitive: pixel rectangle (u0, v0, u1, v1) of its near-clipped OBB and nearest
+    depth; near = inf when it is behind the camera or off screen."""
+    P = obbs_cam.shape[0]
+    rect = np.zeros((P, 4))
+    near = np.full(P, np.inf)
+    pts = np.empty((8, 3))
+    for i in range(P):
+        c = obbs_cam[i, 0:3]
+        h = obbs_cam[i, 3:6]
+        R = obbs_cam[i, 6:15].reshape(3, 3)
+        zmin = np.inf
+        for k in range(8):
+            for a in range(3):
+                pts[k, a] = c[a] + R[a, 0] * corners[k, 0] * h[0] + R[a, 1] * corners[k, 1] * h[1] + R[a, 2] * corners[k, 2] * h[2]
+            zmin = min(zmin, pts[k, 2])
+        u0, v0, u1, v1 = np.inf, np.inf, -np.inf, -np.inf
+        n_front = 0
+        for k in range(8):
+            z = pts[k, 2]
+            if z >= _Z_NEAR_M:
+                n_front += 1
+                u, v = fx * pts[k, 0] / z + cx, fy * pts[k, 1] / z + cy
+                u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
+        if n_front == 0:
+            continue
+        if n_front < 8:
+            for e in range(edges.shape[0]):
+                za, zb = pts[edges[e, 0], 2], pts[edges[e, 1], 2]
+                if (za < _Z_NEAR_M) != (zb < _Z_NEAR_M):
+                    s = (_Z_NEAR_M - za) / (zb - za)
+                    x = pts[edges[e, 0], 0] + s * (pts[edges[e, 1], 0] - pts[edges[e, 0], 0])
+                    y = pts[edges[e, 0], 1] + s * (pts[edges[e, 1], 1] - pts[edges[e, 0], 1])
+                    u, v = fx * x / _Z_NEAR_M + cx, fy * y / _Z_NEAR_M + cy
+                    u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
+        if u1 < 0.0 or v1 < 0.0 or u0 > W - 1 or v0 > H - 1:
+            continue
+        rect[i, 0], rect[i, 1], rect[i, 2], rect[i, 3] = u0, v0, u1, v1
+        near[i] = max(zmin, _Z_NEAR_M)
+    return rect, near
+
+
+@njit(cache=True)
+def _bin_tiles(rect, near, W, H, tile):
+    """Tile lists in CSR form (start [T+1], items), each front to back by nearest depth."""
+    tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
+    order = np.argsort(near)
+    counts = np.zeros(tw * th + 1, dtype=np.int64)
+    ranges = np.zeros((rect.shape[0], 4), dtype=np.int64)
+    for i in order:
+        if near[i] == np.inf:
+            break
+        x0 = int(max(rect[i, 0], 0.0)) // tile
+        y0 = int(max(rect[i, 1], 0.0)) // tile
+        x1 = int(min(rect[i, 2], W - 1.0)) // tile
+        y1 = int(min(rect[i, 3], H - 1.0)) // tile
+        ranges[i, 0], ranges[i, 1], ranges[i, 2], ranges[i, 3] = x0, y0, x1, y1
+        for ty in range(y0, y1 + 1):
+            for tx in range(x0, x1 + 1):
+                counts[ty * tw + tx + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    items = np.empty(start[-1], dtype=np.int64)
+    for i in order:
+        if near[i] == np.inf:
+            break
+        for ty in range(ranges[i, 1], ranges[i, 3] + 1):
+            for tx in range(ranges[i, 0], ranges[i, 2] + 1):
+                k = ty * tw + tx
+                items[fill[k]] = i
+                fill[k] += 1
+    return start, items
+
+
+@njit(cache=True, parallel=True)
+def _cast(kinds, params_cam, near, start, items, fx, fy, cx, cy, W, H, tile):
+    """Depth z [H,W] float32 (0 = miss) and |cos incidence| [H,W] float32 per pixel."""
+    depth = np.zeros((H, W), dtype=np.float32)
+    cos_inc = np.zeros((H, W), dtype=np.float32)
+    tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
+    for k in prange(tw * th):
+        ty, tx = k // tw, k % tw
+        s, e = start[k], start[k + 1]
+        if s == e:
+            continue
+        for v in range(ty * tile, min((ty + 1) * tile, H)):
+            dy = (v - cy) / fy
+            for u in range(tx * tile, min((tx + 1) * tile, W)):
+                dx = (u - cx) / fx
+                best = np.inf
+                best_j = -1
+                for m in range(s, e):
+                    j = items[m]
+                    if near[j] >= best:
+                        break
+                    t = prim_ray(kinds[j], params_cam[j], 0.0, 0.0, 0.0, dx, dy, 1.0)
+                    if t < best:
+                        best = t
+                        best_j = j
+                if best_j >= 0:
+                    nx, ny, nz = prim_normal(kinds[best_j], params_cam[best_j], best * dx, best * dy, best)
+                    depth[v, u] = best
+                    cos_inc[v, u] = abs(nx * dx + ny * dy + nz) / math.sqrt(dx * dx + dy * dy + 1.0)
+    return depth, cos_inc
+
+
+@njit(cache=True, inline="always")
+def _hash_uniform(key, i, stream):
+    """Uniform in (0, 1) from a splitmix64 hash of (key, pixel index, stream)."""
+    x = np.uint64(key) ^ (np.uint64(i) * np.uint64(0x9E3779B97F4A7C15)) ^ (np.uint64(stream) * np.uint64(0xD1B54A32D192ED03))
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> np.uint64(31))
+    return (np.float64(x >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True, parallel=True)
+def _sensor(depth, cos_inc, key, depth_min_m, depth_max_m, sigma_base_m, sigma_quad_per_m, fb_px_m, disparity_step_px, cos_grazing_start, cos_grazing_max, dropout_prob):
+    """Exact depth [H,W] -> uint16 mm with the sensor model (see the module docstring)."""
+    H, W = depth.shape
+    out = np.zeros((H, W), dtype=np.uint16)
+    for v in prange(H):
+        for u in range(W):
+            z = np.float64(depth[v, u])
+            if z <= 0.0:
+                continue
+            i = v * W + u
+            c = np.float64(cos_inc[v, u])
+            if c < cos_grazing_max:
+                continue
+            if c < cos_grazing_start:
+                p_drop = (cos_grazing_start - c) / (cos_grazing_start - cos_grazing_max)
+                if _hash_uniform(key, i, 0) < p_drop:
+                    continue
+            if dropout_prob > 0.0 and _hash_uniform(key, i, 1) < dropout_prob:
+                continue
+            u1 = _hash_uniform(key, i, 2)
+            u2 = _hash_uniform(key, i, 3)
+            g = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+            z = z + g * (sigma_base_m + sigma_quad_per_m * z * z)
+            if disparity_step_px > 0.0 and z > 0.0:
+                disp = fb_px_m / z
+                disp = math.floor(disp / disparity_step_px + 0.5) * disparity_step_px
+                if disp <= 0.0:
+                    continue
+                z = fb_px_m / disp
+            if z < depth_min_m or z > depth_max_m:
+                continue
+            mm = math.floor(z * 1000.0 + 0.5)
+            if mm < 1.0 or mm > 65535.0:
+                continue
+            out[v, u] = np.uint16(mm)
+    return out
+
+
+class DepthCamera:
+    """A simulated depth sensor with pinhole intrinsics (default PrimeSense 640x480).
+
+    Noise: sigma_base_m + sigma_quad_per_m * z^2 (z in m), then disparity steps of
+    disparity_step_px for a projector-camera baseline of baseline_m (0 disables), then rounding
+    to mm. Incidence beyond grazing_start_deg drops pixels with a probability rising linearly to
+    1 at grazing_max_deg; dropout_prob drops any pixel at random. No return (0) below
+    depth_min_m or beyond depth_max_m. seed seeds the camera's own noise stream.
+    """
+
+    def __init__(
+        self,
+        intrinsics: Intrinsics = PRIMESENSE,
+        depth_min_m: float = 0.3,
+        depth_max_m: float = 5.0,
+        sigma_base_m: float = 0.0012,
+        sigma_quad_per_m: float = 0.0019,
+        baseline_m: float = 0.075,
+        disparity_step_px: float = 0.125,
+        grazing_start_deg: float = 70.0,
+        grazing_max_deg: float = 85.0,
+        dropout_prob: float = 0.002,
+        tile_px: int = 16,
+        seed: int = 0,
+    ):
+        if not 0.0 <= depth_min_m < depth_max_m:
+            raise ValueError(f"need 0 <= depth_min_m < depth_max_m, got {depth_min_m}, {depth_max_m}")
+        if depth_max_m > 65.535:
+            raise ValueError(f"depth_max_m {depth_max_m} does not fit uint16 millimetres")
+        if sigma_base_m < 0 or sigma_quad_per_m < 0 or disparity_step_px < 0 or baseline_m <= 0:
+            raise ValueError("noise parameters must be non-negative (baseline_m positive)")
+        if not 0.0 <= grazing_start_deg <= grazing_max_deg <= 90.0:
+            raise ValueError(f"need 0 <= grazing_start_deg <= grazing_max_deg <= 90, got {grazing_start_deg}, {grazing_max_deg}")
+        if not 0.0 <= dropout_prob < 1.0:
+            raise ValueError(f"dropout_prob must be in [0, 1), got {dropout_prob}")
+        if tile_px < 1:
+            raise ValueError(f"tile_px must be positive, got {tile_px}")
+        self.intrinsics = intrinsics
+        self.depth_min_m, self.depth_max_m = float(depth_min_m), float(depth_max_m)
+        self.sigma_base_m, self.sigma_quad_per_m = float(sigma_base_m), float(sigma_quad_per_m)
+        self.baseline_m, self.disparity_step_px = float(baseline_m), float(disparity_step_px)
+        self.grazing_start_deg, self.grazing_max_deg = float(grazing_start_deg), float(grazing_max_deg)
+        self.dropout_prob = float(dropout_prob)
+        self.tile_px = int(tile_px)
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(seed)
+
+    def _cast(self, scene, T_world_cam):
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
+        R_wc, t_wc = T[:3, :3], T[:3, 3]
+        R = np.ascontiguousarray(R_wc.T)
+        t = np.ascontiguousarray(-R_wc.T @ t_wc)
+        K = self.intrinsics
+        pc, oc = _to_camera(scene.kinds, scene.params, scene.obbs, R, t)
+        rect, near = _screen_bounds(oc, _BOX_CORNERS, _BOX_EDGES, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+        start, items = _bin_tiles(rect, near, K.width, K.height, self.tile_px)
+        return _cast(scene.kinds, pc, near, start, items, K.fx, K.fy, K.cx, K.cy, K.width, K.height, self.tile_px)
+
+    def render_exact(self, scene, T_world_cam) -> np.ndarray:
+        """Exact depth z [H,W] float32 in metres (0 = no surface), no sensor model or range limits."""
+        return self._cast(scene, T_world_cam)[0]
+
+    def render(self, scene, T_world_cam, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Sensor depth [H,W] uint16 in mm (0 = no return). rng: noise source (default: the
+        camera's own stream, so a camera built with the same seed repeats the same frames)."""
+        depth, cos_inc = self._cast(scene, T_world_cam)
+        key = int((rng if rng is not None else self._rng).integers(0, 2**63 - 1))
+        return _sensor(
+            depth,
+            cos_inc,
+            key,
+            self.depth_min_m,
+            self.depth_max_m,
+            self.sigma_base_m,
+            self.sigma_quad_per_m,
+            self.intrinsics.fx * self.baseline_m,
+            self.disparity_step_px,
+            math.cos(math.radians(self.grazing_start_deg)),
+            math.cos(math.radians(self.grazing_max_deg)),
+            self.dropout_prob,
+        )
+
+    def sigma_m(self, z_m):
+        """Noise standard deviation (m) at depth z_m, before quantisation."""
+        return self.sigma_base_m + self.sigma_quad_per_m * np.asarray(z_m) ** 2
