@@ -1,0 +1,270 @@
+"""The NeuralBlox nets at runtime: onnxruntime sessions over an exported model folder (no torch).
+
+All arrays are float32 numpy in the network frame (y-up world coordinates, metres). A crop is a voxel's
+input volume [crop_lo, crop_hi] (1.2 m for the paper's CPU configuration); latents are
+[B,128,6,6,6] and feature volumes [B,32,24,24,24], both [C, z, y, x].
+
+The model folder is what `tools/export/to_onnx.py` writes: `encoder`, `fusion`, `decoder` (latent ->
+feature volume) and `decoder_mlp` (query point + sampled feature -> logit) graphs in fp32 and static
+INT8 (QDQ), and `manifest.json` with their sha256 and the configuration the nets assume. The
+decoder's trilinear feature sampling (align_corners, border, continuous index pn * 23) is a numba
+kernel here, shared by `decode_grid` and `decode_points`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+MANIFEST_NAME = "manifest.json"
+FORMAT_VERSION = 1
+GRAPHS = ("encoder", "fusion", "decoder", "decoder_mlp")
+PRECISIONS = ("int8", "fp32")
+_MLP_CHUNK = 1 << 17     # query points per decoder_mlp call (bounds the intermediate memory)
+
+
+class ModelError(RuntimeError):
+    """A model folder that cannot be used: missing files, hash mismatch, unknown format."""
+
+
+def default_model_dir() -> Path:
+    """`$NBX_EDGE_MODELS` if set, else the bundled `<repo>/models/default`."""
+    env = os.environ.get("NBX_EDGE_MODELS")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "models" / "default"
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(model_dir: Path) -> dict:
+    path = Path(model_dir) / MANIFEST_NAME
+    if not path.is_file():
+        raise ModelError(f"{path} not found: not an exported model folder (run tools/export/to_onnx.py)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}: invalid JSON ({e})") from None
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ModelError(f"{path}: format_version {manifest.get('format_version')!r}, "
+                         f"this runtime reads {FORMAT_VERSION}")
+    return manifest
+
+
+def verify_files(model_dir: Path, manifest: dict, names) -> None:
+    """Check that each file in `names` exists and has the sha256 the manifest records."""
+    for name in names:
+        entry = manifest["files"].get(name)
+        if entry is None:
+            raise ModelError(f"{Path(model_dir) / MANIFEST_NAME}: no entry for {name}")
+        path = Path(model_dir) / name
+        if not path.is_file():
+            raise ModelError(f"{path} missing (listed in the manifest)")
+        actual = sha256_of(path)
+        if actual != entry["sha256"]:
+            raise ModelError(f"{path}: sha256 mismatch: manifest expects {entry['sha256']}, file has {actual} "
+                             f"(file changed after export; re-export or restore it)")
+
+
+@njit(cache=True)
+def _trilinear(volume_cl, pn, out):
+    """Sample channel-last volumes [B,D,H,W,C] at normalised coords pn [B,M,3] (x, y, z indexing W, H, D)
+    like grid_sample(align_corners=True, padding_mode='border') -> out [B,M,C]."""
+    nb, dd, hh, ww, nc = volume_cl.shape
+    m = pn.shape[1]
+    for b in range(nb):
+        for i in range(m):
+            # grid_sample: g = 2 pn - 1; source index ((g + 1) / 2) * (size - 1), clipped to the border
+            ix = ((np.float32(2.0) * pn[b, i, 0] - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(ww - 1)
+            iy = ((np.float32(2.0) * pn[b, i, 1] - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(hh - 1)
+            iz = ((np.float32(2.0) * pn[b, i, 2] - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(dd - 1)
+            ix = min(max(ix, np.float32(0.0)), np.float32(ww - 1))
+            iy = min(max(iy, np.float32(0.0)), np.float32(hh - 1))
+            iz = min(max(iz, np.float32(0.0)), np.float32(dd - 1))
+            x0 = int(np.floor(ix))
+            y0 = int(np.floor(iy))
+            z0 = int(np.floor(iz))
+            # weights and summation order as torch's 3-D grid sampler: (x, y, z) products, corners z-y-x
+            wx = (np.float32(x0 + 1) - ix, ix - np.float32(x0))
+            wy = (np.float32(y0 + 1) - iy, iy - np.float32(y0))
+            wz = (np.float32(z0 + 1) - iz, iz - np.float32(z0))
+            for c in range(nc):
+                out[b, i, c] = 0.0
+            for dz in range(2):
+                z = z0 + dz
+                if z >= dd:
+                    continue
+                for dy in range(2):
+                    y = y0 + dy
+                    if y >= hh:
+                        continue
+                    for dx in range(2):
+                        x = x0 + dx
+                        if x >= ww:
+                            continue
+                        w = wx[dx] * wy[dy] * wz[dz]
+                        for c in range(nc):
+                            out[b, i, c] += w * volume_cl[b, z, y, x, c]
+    return out
+
+
+def sample_volume(volume: np.ndarray, pn: np.ndarray) -> np.ndarray:
+    """Trilinear features [B,M,C] of feature volumes [B,C,24,24,24] at normalised coords pn [B,M,3]."""
+    volume_cl = np.ascontiguousarray(volume.transpose(0, 2, 3, 4, 1))
+    out = np.empty((pn.shape[0], pn.shape[1], volume.shape[1]), np.float32)
+    return _trilinear(volume_cl, np.ascontiguousarray(pn, dtype=np.float32), out)
+
+
+def grid_queries(query_lo: np.ndarray, size: float = 1.0, n: int = 25) -> np.ndarray:
+    """[B,3] lower corners -> [B,n,n,n,3] query points query_lo + k * t, t = ((lo + size) - lo) / n in
+    float32 (as the reference), indexed [kx, ky, kz]."""
+    lo = np.asarray(query_lo, np.float32)
+    t = ((lo + np.float32(size)) - lo) / np.float32(n)
+    k = np.arange(n, dtype=np.float32)
+    axes = lo[:, None, :] + k[None, :, None] * t[:, None, :]         # [B,n,3]
+    q = np.empty((lo.shape[0], n, n, n, 3), np.float32)
+    q[..., 0] = axes[:, :, None, None, 0]
+    q[..., 1] = axes[:, None, :, None, 1]
+    q[..., 2] = axes[:, None, None, :, 2]
+    return q
+
+
+def _f32(name: str, a, shape_tail: tuple, ndim: int | None = None) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype.kind != "f":
+        raise ValueError(f"{name}: expected a float array, got dtype {a.dtype}")
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    nd = ndim if ndim is not None else len(shape_tail) + 1
+    if a.ndim != nd or tuple(a.shape[nd - len(shape_tail):]) != shape_tail:
+        raise ValueError(f"{name}: expected shape [..., {', '.join(map(str, shape_tail))}] with {nd} dims, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name}: contains NaN or inf")
+    return a
+
+
+class Nets:
+    """Encoder, fusion and decoder sessions of one model folder, created once and warmed up."""
+
+    def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str):
+        self._s = sessions
+        self.manifest = manifest
+        self.model_dir = Path(model_dir)
+        self.precision = precision
+        cfg = manifest["config"]
+        self.voxel_size_m = float(cfg["voxel_size_m"])
+        self.input_size_m = float(cfg["input_size_m"])
+        self.grid = int(cfg["grid"])
+        self.latent_shape = tuple(cfg["latent_shape"])
+        self.feature_channels = int(cfg["feature_channels"])
+        self.query_grid_n = int(cfg["query_grid_n"])
+        self.tau_occ = float(cfg["tau_occ"])
+
+    @classmethod
+    def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
+             spinning: bool = False, verify: bool = True) -> "Nets":
+        """Open `model_dir` (default: `default_model_dir()`), verify the manifest hashes, create and
+        warm up the sessions. precision: "int8" (static QDQ) or "fp32"."""
+        import onnxruntime as ort
+
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
+        manifest = read_manifest(model_dir)
+        files = manifest["graphs"][precision]
+        if verify:
+            verify_files(model_dir, manifest, [files[g] for g in GRAPHS])
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+        sessions = {g: ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
+                    for g in GRAPHS}
+        nets = cls(sessions, manifest, model_dir, precision)
+        nets._warm_up()
+        return nets
+
+    def _warm_up(self) -> None:
+        lo = np.zeros((2, 3), np.float32)
+        hi = lo + np.float32(self.input_size_m)
+        pts = np.full((16, 3), self.input_size_m / 2, np.float32)
+        lat = self.encode(pts, np.arange(16) % 2, lo, hi)
+        self.decode_grid(self.fuse(lat), lo, hi, lo + 0.1, n=4)
+
+    # ------------------------------------------------------------------ nets
+
+    def encode(self, points, crop_index, crop_lo, crop_hi) -> np.ndarray:
+        """points [N,3] world, crop_index [N] (0..B-1, the crop each point feeds), crop_lo/hi [B,3]
+        input-volume bounds -> latents [B,128,6,6,6]. Every point must lie in its crop (bounds inclusive)."""
+        lo = _f32("crop_lo", crop_lo, (3,))
+        hi = _f32("crop_hi", crop_hi, (3,))
+        if lo.shape != hi.shape or lo.shape[0] == 0:
+            raise ValueError(f"crop_lo {lo.shape} and crop_hi {hi.shape} must both be [B,3] with B >= 1")
+        if not (hi > lo).all():
+            raise ValueError("crop_hi must exceed crop_lo on every axis")
+        pts = _f32("points", points, (3,))
+        ci = np.asarray(crop_index)
+        if ci.dtype.kind not in "iu" or ci.shape != (pts.shape[0],):
+            raise ValueError(f"crop_index: expected an integer array of shape ({pts.shape[0]},), got {ci.dtype} {ci.shape}")
+        ci = ci.astype(np.int64)
+        if len(ci) and (ci.min() < 0 or ci.max() >= lo.shape[0]):
+            raise ValueError(f"crop_index out of range 0..{lo.shape[0] - 1}: min {ci.min()}, max {ci.max()}")
+        outside = ~np.all((pts >= lo[ci]) & (pts <= hi[ci]), axis=1)
+        if outside.any():
+            i = int(np.argmax(outside))
+            raise ValueError(f"{int(outside.sum())} points lie outside their crop's input volume, e.g. point {i} "
+                             f"{pts[i].tolist()} not in crop {ci[i]} [{lo[ci[i]].tolist()}, {hi[ci[i]].tolist()}]")
+        return self._s["encoder"].run(None, {"points": pts, "crop_index": ci, "crop_lo": lo, "crop_hi": hi})[0]
+
+    def fuse(self, latent_mean) -> np.ndarray:
+        """latent_mean [B,128,6,6,6] (latent_sum / count) -> fused latents [B,128,6,6,6]."""
+        z = _f32("latent_mean", latent_mean, self.latent_shape, 5)
+        return self._s["fusion"].run(None, {"latent_mean": z})[0]
+
+    def feature_volume(self, latents) -> np.ndarray:
+        """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24]."""
+        z = _f32("latents", latents, self.latent_shape, 5)
+        return self._s["decoder"].run(None, {"latents": z})[0]
+
+    def _mlp(self, points: np.ndarray, features: np.ndarray) -> np.ndarray:
+        out = np.empty(points.shape[0], np.float32)
+        for s in range(0, points.shape[0], _MLP_CHUNK):
+            e = min(s + _MLP_CHUNK, points.shape[0])
+            out[s:e] = self._s["decoder_mlp"].run(None, {"points": points[s:e], "features": features[s:e]})[0]
+        return out
+
+    def _decode(self, latents, crop_lo, crop_hi, queries: np.ndarray) -> np.ndarray:
+        lo = _f32("crop_lo", crop_lo, (3,))
+        hi = _f32("crop_hi", crop_hi, (3,))
+        b, m = queries.shape[:2]
+        if lo.shape[0] != b or hi.shape[0] != b or np.shape(latents)[0] != b:
+            raise ValueError(f"batch sizes differ: latents {np.shape(latents)[0]}, crop_lo {lo.shape[0]}, "
+                             f"crop_hi {hi.shape[0]}, queries {b}")
+        volume = self.feature_volume(latents)
+        pn = (queries - lo[:, None, :]) / (hi - lo)[:, None, :]
+        feat = sample_volume(volume, pn)
+        return self._mlp(queries.reshape(-1, 3), feat.reshape(b * m, -1)).reshape(b, m)
+
+    def decode_points(self, latents, crop_lo, crop_hi, queries) -> np.ndarray:
+        """Occupancy logits [B,M] at world query points [B,M,3] of each crop (outside the input volume
+        the features are clamped to its border, as in the reference)."""
+        q = _f32("queries", queries, (3,), 3)
+        return self._decode(latents, crop_lo, crop_hi, q)
+
+    def decode_grid(self, latents, crop_lo, crop_hi, query_lo, size: float = 1.0, n: int = 25) -> np.ndarray:
+        """Logits [B,n,n,n] ([kx,ky,kz]) on the grid query_lo + k * size / n, k = 0..n-1 per axis."""
+        qlo = _f32("query_lo", query_lo, (3,))
+        if n < 1 or not size > 0:
+            raise ValueError(f"need n >= 1 and size > 0, got n={n}, size={size}")
+        q = grid_queries(qlo, size, n).reshape(qlo.shape[0], n ** 3, 3)
+        return self._decode(latents, crop_lo, crop_hi, q).reshape(qlo.shape[0], n, n, n)

@@ -1,0 +1,244 @@
+"""Official-layout NeuralBlox checkpoints -> the runtime's ONNX model folder (fp32 + static INT8 QDQ).
+
+    python tools/export/to_onnx.py --backbone CKPT --fusion CKPT --out DIR [--calib FRAMES] [--tau-occ 0.05]
+
+Writes encoder/fusion/decoder/decoder_mlp `.onnx` (fp32) and `.int8.onnx` (QDQ, calibrated on real
+crops built from depth frames), and `manifest.json` (see nbx_edge/nets.py for the graphs).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):                      # run as a script: make `tools` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from nbx_edge import nets as rt                    # noqa: E402
+from tools.export import calib as cb               # noqa: E402
+
+OPSET = 18
+CONFIG = {"voxel_size_m": 1.0, "input_size_m": 1.2, "grid": 24, "latent_shape": [128, 6, 6, 6],
+          "feature_channels": 32, "pos_encoding_unit_m": 0.02, "query_grid_n": 25,
+          "input_sampling": 0.05, "voxel_update_threshold": 0.05, "depth_trunc_m": 3.0,
+          "frame": "network frame: y-up world, metres; volumes [C, z, y, x]"}
+QUANT_OPS = ["Conv", "MatMul", "Gemm"]
+
+
+def _files(precision: str) -> dict[str, str]:
+    suffix = ".onnx" if precision == "fp32" else ".int8.onnx"
+    return {g: g + suffix for g in rt.GRAPHS}
+
+
+def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
+    import onnx
+    import torch
+
+    from tools.export.onnx_graphs import graph_specs
+
+    for name, (module, args, inputs, outputs, dynamic) in graph_specs(encoder, decoder, fusion).items():
+        path = out_dir / f"{name}.onnx"
+        with torch.no_grad():
+            torch.onnx.export(module.eval(), args, str(path), input_names=inputs, output_names=outputs,
+                              dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+        model = onnx.load(str(path))
+        del model.graph.value_info[:]      # the tracer's intermediate shapes are partly wrong (scatter targets)
+        onnx.checker.check_model(model)
+        onnx.save(model, str(path))
+
+
+def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> dict:
+    files = {}
+    for p in precisions:
+        for name in _files(p).values():
+            files[name] = {"sha256": rt.sha256_of(out_dir / name), "bytes": (out_dir / name).stat().st_size}
+    manifest = {"format_version": rt.FORMAT_VERSION, "opset": OPSET,
+                "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "config": dict(CONFIG, tau_occ=tau_occ),
+                "graphs": {p: _files(p) for p in precisions}, "files": files, **extra}
+    (out_dir / rt.MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def calibration_frames(calib: Path | None, n_frames: int, seed: int = 0, align: str = "redwood"):
+    """(description, list of FrameCrops) from depth frames: `calib` (Redwood layout), else the shared
+    Redwood folder when present, else synthetic rooms (noted in the manifest)."""
+    folder = Path(calib) if calib is not None else (cb.REDWOOD_DIR if cb.REDWOOD_DIR.is_dir() else None)
+    if folder is None:
+        frames = [cb.crops_of_frame(p) for _, p in cb.synthetic_frames(n_frames, seed, n_points=12000)]
+        return f"synthetic box room ({n_frames} views): no depth frames given or found", [f for f in frames if f]
+    if not folder.is_dir():
+        raise FileNotFoundError(f"calibration folder not found: {folder}")
+    ids = cb.frame_ids_in(folder)
+    if not ids:
+        raise ValueError(f"{folder}: no frame-XXXXXX.depth.png files")
+    pick = [ids[i] for i in np.linspace(0, len(ids) - 1, n_frames).round().astype(int)]
+    A = cb.REDWOOD_ALIGN if align == "redwood" else np.eye(4)
+    frames = [cb.crops_of_frame(p) for _, p in cb.redwood_frames(folder, pick, align=A, seed=seed)]
+    return f"{folder} frames {pick} (align: {align})", [f for f in frames if f]
+
+
+class _Reader:
+    """onnxruntime CalibrationDataReader over a list of feed dicts, with a tqdm bar."""
+
+    def __init__(self, feeds: list[dict], desc: str, progress: bool):
+        from tqdm import tqdm
+        self._it = iter(tqdm(feeds, desc=desc, unit="batch", disable=not progress, leave=False))
+
+    def get_next(self):
+        return next(self._it, None)
+
+
+def _calibration_feeds(nets: rt.Nets, frames, mlp_stride: int = 7) -> dict[str, list[dict]]:
+    feeds = {g: [] for g in rt.GRAPHS}
+    for fc in frames:
+        feeds["encoder"].append({"points": fc.points, "crop_index": fc.crop_index,
+                                 "crop_lo": fc.crop_lo, "crop_hi": fc.crop_hi})
+        lat = nets.encode(fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi)
+        feeds["fusion"].append({"latent_mean": lat})
+        fused = nets.fuse(lat)
+        feeds["decoder"].append({"latents": fused})
+        vol = nets.feature_volume(fused)
+        q = rt.grid_queries(fc.voxel_lo).reshape(len(fc.voxel_lo), -1, 3)[:, ::mlp_stride]
+        pn = (q - fc.crop_lo[:, None]) / (fc.crop_hi - fc.crop_lo)[:, None]
+        feat = rt.sample_volume(vol, pn)
+        feeds["decoder_mlp"].append({"points": q.reshape(-1, 3), "features": feat.reshape(-1, feat.shape[-1])})
+    return feeds
+
+
+def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    for g in rt.GRAPHS:
+        with tempfile.TemporaryDirectory() as tmp:
+            quantize_static(str(out_dir / f"{g}.onnx"), str(out_dir / f"{g}.int8.onnx"),
+                            _Reader(feeds[g], f"calibrating {g}", progress),
+                            quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
+                            weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=QUANT_OPS,
+                            calibrate_method=CalibrationMethod.MinMax,
+                            extra_options={"CalibTensorRangeSymmetric": False, "WeightSymmetric": True,
+                                           "CalibMovingAverage": False, "CalibTempDir": tmp})
+
+
+def int8_agreement(fp32: rt.Nets, int8: rt.Nets, frames, tau_occ: float) -> dict:
+    """Occupancy decisions of the INT8 pipeline vs fp32 on the 25^3 grids of the frames' crops."""
+    thr = float(np.log(tau_occ / (1 - tau_occ)))
+    a, b = [], []
+    for fc in frames:
+        outs = []
+        for nets in (fp32, int8):
+            lat = nets.fuse(nets.encode(fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi))
+            outs.append(nets.decode_grid(lat, fc.crop_lo, fc.crop_hi, fc.voxel_lo).ravel())
+        a.append(outs[0]), b.append(outs[1])
+    return agreement_stats(np.concatenate(a), np.concatenate(b), thr, len(frames),
+                           sum(len(f.crop_lo) for f in frames))
+
+
+def agreement_stats(ref: np.ndarray, test: np.ndarray, logit_thr: float, n_frames: int, n_crops: int) -> dict:
+    err = np.abs(ref.astype(np.float64) - test)
+    return {"agreement_at_tau_occ": float(np.mean((ref >= logit_thr) == (test >= logit_thr))),
+            "agreement_at_p_0_5": float(np.mean((ref >= 0) == (test >= 0))),
+            "occupied_fraction_fp32_at_tau_occ": float(np.mean(ref >= logit_thr)),
+            "max_abs_logit_error": float(err.max()), "mean_abs_logit_error": float(err.mean()),
+            "fp32_logit_range": [float(ref.min()), float(ref.max())],
+            "n_queries": int(ref.size), "n_frames": n_frames, "n_crops": n_crops}
+
+
+def _torch_vs_ort(encoder, decoder, fusion, nets: rt.Nets, fc) -> float:
+    """Max |logit| difference, torch vs the fp32 ORT pipeline, on one frame's crops."""
+    import torch
+
+    with torch.no_grad():
+        lat = fusion(encoder(torch.from_numpy(fc.points), torch.from_numpy(fc.crop_index),
+                             torch.from_numpy(fc.crop_lo), torch.from_numpy(fc.crop_hi)))
+        q = rt.grid_queries(fc.voxel_lo).reshape(len(fc.voxel_lo), -1, 3)
+        ref = decoder(lat, torch.from_numpy(fc.crop_lo), torch.from_numpy(fc.crop_hi), torch.from_numpy(q)).numpy()
+    got = nets.decode_grid(nets.fuse(nets.encode(fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi)),
+                           fc.crop_lo, fc.crop_hi, fc.voxel_lo)
+    return float(np.abs(ref.reshape(got.shape) - got).max())
+
+
+def _source(ckpt) -> dict:
+    if isinstance(ckpt, (str, Path)):
+        return {"path": str(ckpt), "sha256": rt.sha256_of(Path(ckpt))}
+    return {"path": None, "note": "modules passed in memory"}
+
+
+def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, int8: bool = True,
+                  calib_frames: int = 16, eval_frames: int = 6, calib_align: str = "redwood",
+                  threads: int = 2, progress: bool = True, frames=None) -> dict:
+    """Export a model folder; returns the manifest.
+
+    backbone: checkpoint path or (Encoder, Decoder); fusion: checkpoint path or FusionNet.
+    frames: optional (description, [FrameCrops]) to calibrate and evaluate on instead of `calib`;
+    the first `calib_frames` calibrate, the next `eval_frames` measure INT8 agreement.
+    """
+    from tools.export import nets_torch as nt
+
+    encoder, decoder = nt.load_backbone(backbone) if isinstance(backbone, (str, Path)) else backbone
+    fusion_net = nt.load_fusion(fusion) if isinstance(fusion, (str, Path)) else fusion
+    if not 0 < tau_occ < 1:
+        raise ValueError(f"tau_occ must be a probability in (0, 1), got {tau_occ}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    extra = {"source": {"backbone": _source(backbone), "fusion": _source(fusion)}}
+
+    _export_fp32(encoder, decoder, fusion_net, out_dir)
+    _write_manifest(out_dir, ["fp32"], tau_occ, extra)
+    fp32 = rt.Nets.load(out_dir, "fp32", threads=threads)
+    if frames is None:
+        desc, all_frames = calibration_frames(calib, calib_frames + eval_frames, align=calib_align)
+    else:
+        desc, all_frames = frames
+    if len(all_frames) < 2:
+        raise ValueError(f"calibration needs at least 2 frames with crops, got {len(all_frames)} ({desc})")
+    n_cal = min(calib_frames, len(all_frames) - 1)
+    cal, held_out = all_frames[:n_cal], all_frames[n_cal:]
+    extra["fp32_vs_torch_max_abs_logit"] = _torch_vs_ort(encoder, decoder, fusion_net, fp32, held_out[0])
+    if not int8:
+        return _write_manifest(out_dir, ["fp32"], tau_occ, extra)
+
+    _quantize(out_dir, _calibration_feeds(fp32, cal), progress)
+    _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
+    q8 = rt.Nets.load(out_dir, "int8", threads=threads)
+    extra["int8"] = {"quantization": {"format": "QDQ", "activations": "uint8 asymmetric", "weights":
+                                      "int8 symmetric per channel", "ops": QUANT_OPS, "calibration": "MinMax"},
+                     "calibration": {"source": desc, "n_frames": len(cal), "n_crops": sum(len(f.crop_lo) for f in cal)},
+                     "agreement": int8_agreement(fp32, q8, held_out, tau_occ)}
+    return _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
+
+
+def _cli():
+    import typer
+
+    app = typer.Typer(add_completion=False)
+
+    @app.command()
+    def run(backbone: Path = typer.Option(..., help="official-layout backbone checkpoint (.pt)"),
+            fusion: Path = typer.Option(..., help="official-layout fusion checkpoint (.pt)"),
+            out: Path = typer.Option(..., help="output model folder"),
+            calib: Path = typer.Option(None, help="Redwood-layout depth frames to calibrate on "
+                                                  "(default: ../shared Redwood frames if present)"),
+            calib_align: str = typer.Option("redwood", help="'redwood' (y-up alignment of the Redwood "
+                                                            "poses) or 'none' (poses already y-up)"),
+            tau_occ: float = typer.Option(0.05, help="occupancy threshold (probability)"),
+            calib_frames: int = typer.Option(16, help="frames to calibrate on"),
+            eval_frames: int = typer.Option(6, help="held-out frames to measure INT8 agreement on"),
+            fp32_only: bool = typer.Option(False, help="skip the INT8 export")):
+        """Export fp32 and INT8 ONNX models with their manifest."""
+        if calib_align not in ("redwood", "none"):
+            raise typer.BadParameter("--calib-align must be 'redwood' or 'none'")
+        m = export_models(backbone, fusion, out, calib=calib, tau_occ=tau_occ, int8=not fp32_only,
+                          calib_frames=calib_frames, eval_frames=eval_frames, calib_align=calib_align)
+        print(json.dumps({k: m[k] for k in m if k in ("int8", "fp32_vs_torch_max_abs_logit", "graphs")}, indent=2))
+
+    app()
+
+
+if __name__ == "__main__":
+    _cli()
