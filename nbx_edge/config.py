@@ -58,7 +58,8 @@ class EdgeConfig:
     tau_occ: float | None = None  # a query node is free if P_occ < tau_occ; None: the models' value
     # Models.
     model_dir: str | None = None  # exported ONNX models; None: the bundled default
-    model_precision: str = "fp32"  # "fp32" | "int8"
+    model_precision: str = "int8"  # "int8" (static QDQ) | "fp32"
+    inference_threads: int = 2  # onnxruntime intra-op threads
 
     def __post_init__(self):
         self.validate()
@@ -107,6 +108,8 @@ class EdgeConfig:
             _check_range("tau_occ", self.tau_occ, 0.0, 1.0, low_open=True, high_open=True)
         if self.model_dir is not None and not isinstance(self.model_dir, str):
             self.model_dir = str(self.model_dir)
+        if not isinstance(self.inference_threads, int) or not 1 <= self.inference_threads <= 64:
+            raise ConfigError(f"inference_threads must be an integer in [1, 64], got {self.inference_threads!r}")
         if self.model_precision not in PRECISIONS:
             raise ConfigError(f"model_precision must be one of {PRECISIONS}, got {self.model_precision!r}")
 

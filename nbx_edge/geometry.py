@@ -353,3 +353,14 @@ def carve_rays(points, sensor_origin, origin, voxel_size, max_voxels_per_ray):
             cur[a] += step[a]
             tmax[a] += tdelta[a]
     return np.sort(out[:n_out])
+
+
+@njit(cache=True, nogil=True)
+def transform_points_f64(T, points):
+    """Apply a 4x4 float64 transform to points [N,3] float64; float64 [N,3] out."""
+    N = points.shape[0]
+    out = np.empty((N, 3), np.float64)
+    for i in range(N):
+        for a in range(3):
+            out[i, a] = T[a, 0] * points[i, 0] + T[a, 1] * points[i, 1] + T[a, 2] * points[i, 2] + T[a, 3]
+    return out

@@ -1,0 +1,395 @@
+"""Edge: the public in-process API of the mapping runtime (integrate frames, answer planners).
+
+Frames: every pose, point, segment and direction passed in or returned is in the configured map
+frame (``EdgeConfig.map_frame``, local NED by default), in metres; ``T_map_cam`` maps camera
+optical points (x right, y down, z forward) into the map frame. Internally the map lives in the
+y-up network frame (``EdgeConfig.network_from_map``).
+
+Threading: one thread integrates (``integrate``/``integrate_points``/``flush``/``save`` serialise
+on a writer lock); any number of threads may query (``occupancy``/``is_free``/``is_free_batch``/
+``ray_ranges``) at any time. Encoding and decoding run outside the query lock (onnxruntime and the
+numba kernels release the GIL); each frame's result is published under a short lock, so queries
+never wait for a frame and always see the last complete state.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from nbx_edge import geometry as geo
+from nbx_edge import queries as qry
+from nbx_edge.config import EdgeConfig
+from nbx_edge.intrinsics import Intrinsics
+from nbx_edge.neural_map import (NeuralMap, block_summary, quantize_logits, quantized_threshold)
+
+UNKNOWN = int(qry.UNKNOWN)
+FREE = int(qry.FREE)
+OCCUPIED = int(qry.OCCUPIED)
+
+DECODE_CHUNK = 8  # voxels per fusion+decoder call
+MAX_VOXELS_PER_RAY = 4096
+
+
+def get_nets(config: EdgeConfig, models=None):
+    """The nets to use: a loaded Nets object, a model directory, or None (config / bundled)."""
+    if models is not None and not isinstance(models, (str, Path)):
+        return models
+    from nbx_edge.nets import Nets, default_model_dir
+
+    model_dir = models if models is not None else (config.model_dir or default_model_dir())
+    return Nets.load(model_dir, precision=config.model_precision, threads=config.inference_threads)
+
+
+class Edge:
+    """A growing NeuralBlox map with planner queries. See the module docstring for frames/threads."""
+
+    def __init__(self, config: EdgeConfig | None = None, models=None):
+        self.config = config if config is not None else EdgeConfig()
+        self.config.validate()
+        self.nets = get_nets(self.config, models)
+        tau = self.config.tau_occ if self.config.tau_occ is not None else float(getattr(self.nets, "tau_occ", 0.05))
+        self.tau_occ = tau
+        self._logit_tau = math.log(tau / (1.0 - tau))
+        self._thr_q = quantized_threshold(self._logit_tau)
+        self._T_net_map = np.ascontiguousarray(self.config.network_from_map, np.float64)
+        self._T_map_net = np.ascontiguousarray(self.config.map_from_network, np.float64)
+        self._origin = np.asarray(self.config.lattice_origin_net_m, np.float64)
+        self._spacing = self.config.query_spacing_m
+        self._n = self.config.queries_per_axis
+        self.map = NeuralMap(self._n)
+        self._query_lock = threading.Lock()
+        self._write_lock = threading.RLock()
+        self._frames = 0
+        self._points = 0
+        self._voxels_encoded_total = 0
+        self._voxels_decoded_total = 0
+        self._last_stamp = None
+        self._time_s = defaultdict(float)
+        self._time_n = defaultdict(int)
+
+    # --- integration ----------------------------------------------------------------------------
+    def integrate(self, depth: np.ndarray, T_map_cam: np.ndarray, intrinsics: Intrinsics, stamp=None) -> dict:
+        """Fuse one depth frame: [H,W] uint16 (units of 1/depth_units_per_m m) or float metres.
+
+        T_map_cam [4,4]: camera optical -> map frame. Samples sampling_ratio of the valid pixels
+        within (depth_min_m, depth_max_m), seeded per frame. Returns a small per-frame report.
+        """
+        cfg = self.config
+        depth = np.asarray(depth)
+        if depth.ndim != 2 or depth.shape != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"depth must be [{intrinsics.height},{intrinsics.width}] to match the intrinsics, "
+                             f"got shape {depth.shape}")
+        if depth.dtype == np.uint16:
+            units = cfg.depth_units_per_m
+        elif depth.dtype in (np.float32, np.float64):
+            units = 1.0
+            depth = depth.astype(np.float32, copy=False)
+        else:
+            raise ValueError(f"depth must be uint16 (scaled) or float32/float64 metres, got {depth.dtype}")
+        T_map_cam = _check_transform("T_map_cam", T_map_cam)
+        with self._write_lock:
+            t0 = time.perf_counter()
+            pix = geo.valid_pixels(depth, units, cfg.depth_min_m, cfg.depth_max_m)
+            k = geo.sample_count(pix.shape[0], cfg.sampling_ratio)
+            seed = (cfg.sampling_seed * 0x9E3779B1 + self._frames * 0x85EBCA77 + 1) & 0xFFFFFFFFFFFF
+            sel = pix[geo.sample_without_replacement(pix.shape[0], k, seed)]
+            pc = geo.pixels_to_camera_points(depth, sel, units, intrinsics.fx, intrinsics.fy,
+                                             intrinsics.cx, intrinsics.cy)
+            T_net_cam = self._T_net_map @ T_map_cam
+            pts = geo.transform_points_f32(T_net_cam, pc)
+            self._tick("sample", t0)
+            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp)
+
+    def integrate_points(self, points_map: np.ndarray, sensor_origin: np.ndarray, stamp=None) -> dict:
+        """Fuse already sampled points [N,3] (map frame) seen from sensor_origin [3] (map frame).
+
+        The >voxel_update_threshold rule counts against N = len(points_map).
+        """
+        pts = np.asarray(points_map)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"points_map must be a finite [N,3] array, got shape {pts.shape}")
+        origin = np.asarray(sensor_origin, np.float64).reshape(-1)
+        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+            raise ValueError(f"sensor_origin must be 3 finite numbers, got {sensor_origin!r}")
+        with self._write_lock:
+            pts_net = geo.transform_points_f32(self._T_net_map, np.ascontiguousarray(pts))
+            o_net = geo.transform_points_f64(self._T_net_map, origin[None])[0]
+            return self._integrate_net(pts_net, o_net, stamp)
+
+    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp) -> dict:
+        cfg = self.config
+        t0 = time.perf_counter()
+        if pts.shape[0]:
+            span = np.abs(np.floor((np.array([pts.min(0), pts.max(0)], np.float64) - self._origin)
+                                   / cfg.voxel_size_m))
+            if span.max() >= geo.MAX_INDEX - 2:
+                raise ValueError("points lie outside the voxel lattice's range (|index| < 2^20 voxels "
+                                 "from lattice_origin_net_m)")
+        keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
+                                                        cfg.input_size_m, cfg.voxel_update_threshold)
+        hit_keys = geo.voxel_keys_of_points(pts, self._origin, cfg.voxel_size_m)
+        carve_keys = (geo.carve_rays(pts, sensor_net, self._origin, cfg.voxel_size_m, MAX_VOXELS_PER_RAY)
+                      if cfg.carve_free_space and pts.shape[0] else np.empty(0, np.int64))
+        self._tick("bin", t0)
+        t0 = time.perf_counter()
+        with self._query_lock:
+            enc_slots = self.map.allocate(keys)
+            hit_slots = self.map.allocate(hit_keys)
+            carve_slots = self.map.allocate(carve_keys)
+            dense = self.map.allocate_dense(enc_slots)
+        self._tick("allocate", t0)
+        if keys.shape[0]:
+            t0 = time.perf_counter()
+            _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m,
+                                              cfg.input_size_m)
+            latents = self.nets.encode(np.ascontiguousarray(pts[pidx]), cidx, ilo, ihi)
+            self.map.accumulate(dense, np.asarray(latents, np.float32))
+            self._tick("encode", t0)
+        decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame,
+                                     hit_slots=hit_slots, observed_slots=carve_slots)
+        self._frames += 1
+        self._points += int(pts.shape[0])
+        self._voxels_encoded_total += int(keys.shape[0])
+        self._last_stamp = stamp
+        return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0]),
+                "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
+
+    def flush(self) -> int:
+        """Decode every dirty voxel and publish: all integrated data is visible to queries."""
+        with self._write_lock:
+            return self._decode_dirty(0)
+
+    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None) -> int:
+        """Fusion + decoder on dirty voxels (into new buffers), then one publish under the lock."""
+        cfg = self.config
+        dirty = self.map.dirty_dense(limit)
+        out_q, out_bm, out_vm = [], [], []
+        for c in range(0, dirty.shape[0], DECODE_CHUNK):
+            d = dirty[c:c + DECODE_CHUNK]
+            t0 = time.perf_counter()
+            fused = self.nets.fuse(self.map.latent_mean(d))
+            self._tick("fuse", t0)
+            t0 = time.perf_counter()
+            qlo, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(self.map.dense_keys[d]), self._origin,
+                                                cfg.voxel_size_m, cfg.input_size_m)
+            logits = self.nets.decode_grid(fused, ilo, ihi, qlo, size=cfg.voxel_size_m, n=self._n)
+            q = quantize_logits(logits)
+            bm, vm = block_summary(q, self.map.nb)
+            out_q.append(q)
+            out_bm.append(bm)
+            out_vm.append(vm)
+            self._tick("decode", t0)
+        t0 = time.perf_counter()
+        with self._query_lock:
+            if dirty.shape[0]:
+                self.map.publish(hit_slots, observed_slots, dirty, np.concatenate(out_q),
+                                 np.concatenate(out_bm), np.concatenate(out_vm))
+            else:
+                self.map.publish(hit_slots, observed_slots)
+        self._tick("publish", t0)
+        self._voxels_decoded_total += int(dirty.shape[0])
+        return int(dirty.shape[0])
+
+    # --- queries (map frame) --------------------------------------------------------------------
+    def occupancy(self, points: np.ndarray):
+        """points [N,3] (map frame) -> (probability [N] float32, state [N] uint8).
+
+        state is UNKNOWN / FREE / OCCUPIED (module constants); probability is NaN where unknown,
+        0.0 in observed empty voxels, else the decoded P_occ of the nearest occupancy node.
+        """
+        p = _check_points("points", points)
+        pn = geo.transform_points_f64(self._T_net_map, p)
+        with self._query_lock:
+            return qry.occupancy_batch(self.map.query_arrays(), pn, self._origin, self._spacing, self._n,
+                                       self._thr_q)
+
+    def is_free(self, segment: np.ndarray, radius: float = 0.0, unknown_is_free: bool = False) -> bool:
+        """True iff every point within `radius` m of segment [2,3] (map frame) is known free.
+
+        Unknown space counts as free only with unknown_is_free=True. Same answer as is_free_batch.
+        """
+        seg = np.asarray(segment, np.float64)
+        if seg.shape != (2, 3):
+            raise ValueError(f"segment must be [2,3] (start, end), got shape {seg.shape}")
+        return bool(self.is_free_batch(seg[None], radius, unknown_is_free)[0])
+
+    def is_free_batch(self, segments: np.ndarray, radius: float = 0.0, unknown_is_free: bool = False) -> np.ndarray:
+        """segments [N,2,3] (map frame) -> bool [N]; see is_free."""
+        seg = np.asarray(segments, np.float64)
+        if seg.ndim != 3 or seg.shape[1:] != (2, 3) or not np.all(np.isfinite(seg)):
+            raise ValueError(f"segments must be a finite [N,2,3] array, got shape {seg.shape}")
+        radius = float(radius)
+        if not (radius >= 0.0 and math.isfinite(radius)):
+            raise ValueError(f"radius must be a finite number >= 0, got {radius}")
+        sn = geo.transform_points_f64(self._T_net_map, seg.reshape(-1, 3)).reshape(seg.shape)
+        with self._query_lock:
+            return qry.is_free_batch(self.map.query_arrays(), sn, radius, bool(unknown_is_free),
+                                     self._origin, self._spacing, self._n, self._thr_q)
+
+    def ray_ranges(self, origin: np.ndarray, directions: np.ndarray, max_range_m: float, step_m: float | None = None):
+        """Distances along rays, e.g. for MAVLink OBSTACLE_DISTANCE.
+
+        origin [3] and directions [K,3] (map frame; normalised here). Samples every step_m
+        (default: the occupancy node spacing) from 0 to max_range_m. Returns (range_m [K] float32,
+        state [K] uint8): range to the first OCCUPIED or UNKNOWN sample and that state, or
+        (max_range_m, FREE) when the ray is known free up to max_range_m.
+        """
+        o = np.asarray(origin, np.float64).reshape(-1)
+        d = _check_points("directions", directions)
+        if o.shape != (3,) or not np.all(np.isfinite(o)):
+            raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
+        norms = np.linalg.norm(d, axis=1)
+        if np.any(norms <= 0):
+            raise ValueError("directions must be non-zero vectors")
+        step = self._spacing if step_m is None else float(step_m)
+        if not (max_range_m > 0 and step > 0 and math.isfinite(max_range_m) and math.isfinite(step)):
+            raise ValueError(f"max_range_m and step_m must be positive, got {max_range_m}, {step_m}")
+        on = geo.transform_points_f64(self._T_net_map, o[None])[0]
+        dn = (d / norms[:, None]) @ self._T_net_map[:3, :3].T
+        with self._query_lock:
+            return qry.ray_ranges(self.map.query_arrays(), on, np.ascontiguousarray(dn), float(max_range_m), step,
+                                  self._origin, self._spacing, self._n, self._thr_q)
+
+    def decode_points(self, points: np.ndarray) -> np.ndarray:
+        """Exact neural query: logits [N] float32 at arbitrary points [N,3] (map frame).
+
+        Runs fusion + decoder on the latents of each point's voxel (NaN where the voxel was never
+        encoded). Slower than occupancy() and serialised with integration; any query density.
+        """
+        cfg = self.config
+        p = _check_points("points", points)
+        pn = geo.transform_points_f64(self._T_net_map, p).astype(np.float32)
+        ijk = np.floor((pn - self._origin) / cfg.voxel_size_m).astype(np.int64)
+        out = np.full(p.shape[0], np.nan, np.float32)
+        with self._write_lock:
+            keys = geo.pack_keys(ijk)
+            uniq, inv = np.unique(keys, return_inverse=True)
+            slots = self.map.slots_of(uniq)
+            dense = np.where(slots >= 0, self.map.dense[np.maximum(slots, 0)], -1)
+            ok = np.flatnonzero((dense >= 0) & (self.map.count[np.maximum(dense, 0)] > 0))
+            for c in range(0, ok.shape[0], DECODE_CHUNK):
+                u = ok[c:c + DECODE_CHUNK]
+                d = dense[u].astype(np.int64)
+                fused = self.nets.fuse(self.map.latent_mean(d))
+                _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(uniq[u]), self._origin, cfg.voxel_size_m,
+                                                  cfg.input_size_m)
+                members = [np.flatnonzero(inv == j) for j in u]
+                M = max(len(m) for m in members)
+                qs = np.zeros((len(u), M, 3), np.float32)
+                for b, m in enumerate(members):
+                    qs[b, : len(m)] = pn[m]
+                    qs[b, len(m):] = pn[m[0]]
+                lg = np.asarray(self.nets.decode_points(fused, ilo, ihi, qs), np.float32)
+                for b, m in enumerate(members):
+                    out[m] = lg[b, : len(m)]
+        return out
+
+    # --- persistence, mesh, stats ---------------------------------------------------------------
+    def save(self, path) -> None:
+        """Write the map (config, latents, counts, decoded grids) atomically; see nbx_edge.mapfile."""
+        from nbx_edge import mapfile
+
+        with self._write_lock:
+            with self._query_lock:
+                arrays = self._snapshot()
+            meta = {"config": self.config.to_dict(), "frames": self._frames, "points": self._points,
+                    "tau_occ": self.tau_occ}
+            mapfile.save(path, meta, arrays)
+
+    @classmethod
+    def load(cls, path, models=None) -> "Edge":
+        """Load a map written by save(); a corrupt or foreign file raises mapfile.MapFileError."""
+        from nbx_edge import mapfile
+
+        meta, arrays = mapfile.load(path)
+        edge = cls(EdgeConfig.from_dict(meta["config"]), models=models)
+        edge._restore(arrays)
+        edge._frames = int(meta.get("frames", 0))
+        edge._points = int(meta.get("points", 0))
+        return edge
+
+    def _snapshot(self) -> dict:
+        m = self.map
+        s, d = m.n_slots, m.n_dense
+        return {"slot_keys": m.slot_keys[:s].copy(), "qstate": m.qstate[:s].copy(), "hit": m.hit[:s].copy(),
+                "dense": m.dense[:s].copy(), "dense_keys": m.dense_keys[:d].copy(),
+                "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(), "dirty": m.dirty[:d].copy(),
+                "logits": m.logits[:d].copy()}
+
+    def _restore(self, a: dict) -> None:
+        from nbx_edge.mapfile import MapFileError
+
+        m = self.map
+        s, d = a["slot_keys"].shape[0], a["dense_keys"].shape[0]
+        if a["logits"].shape[1:] != m.logits.shape[1:] or a["latent_sum"].shape[1:] != m.latent_sum.shape[1:]:
+            raise MapFileError("map file arrays do not match its config (grid or latent shape)")
+        if not (np.all(a["dense"] < d) and np.all(a["dense"] >= -1)):
+            raise MapFileError("map file has dense indices out of range")
+        with self._query_lock:
+            slots = m.allocate(a["slot_keys"])
+            if not np.array_equal(slots, np.arange(s)):
+                raise MapFileError("map file has duplicate voxel keys")
+            m.qstate[:s] = a["qstate"]
+            m.hit[:s] = a["hit"]
+            if d > m.dense_keys.shape[0]:
+                m._grow_dense(d)
+            m.dense[:s] = a["dense"]
+            m.n_dense = d
+            m.dense_keys[:d] = a["dense_keys"]
+            m.latent_sum[:d] = a["latent_sum"]
+            m.count[:d] = a["count"]
+            m.dirty[:d] = a["dirty"]
+            m.logits[:d] = a["logits"]
+            if d:
+                m.block_max[:d], m.voxel_max[:d] = block_summary(m.logits[:d], m.nb)
+
+    def export_mesh(self, path) -> dict:
+        """Marching cubes at tau_occ over the decoded voxels -> binary PLY (map frame)."""
+        from nbx_edge import mesh
+
+        with self._query_lock:
+            arrays = self._snapshot()
+        return mesh.export_mesh(path, arrays, self.config, self._logit_tau)
+
+    def stats(self) -> dict:
+        """Counters, memory and mean per-stage times (ms) since construction."""
+        with self._query_lock:
+            counts = self.map.state_counts()
+            nbytes = self.map.nbytes()
+        return {
+            "frames": self._frames, "points_integrated": self._points,
+            "voxels_encoded_total": self._voxels_encoded_total,
+            "voxels_decoded_total": self._voxels_decoded_total, **counts,
+            "map_bytes": nbytes, "bytes_per_encoded_voxel": self.map.bytes_per_encoded_voxel(),
+            "tau_occ": self.tau_occ, "last_stamp": self._last_stamp,
+            "stage_ms_total": {k: 1e3 * v for k, v in self._time_s.items()},
+            "stage_calls": dict(self._time_n),
+        }
+
+    def _tick(self, stage: str, t0: float) -> None:
+        self._time_s[stage] += time.perf_counter() - t0
+        self._time_n[stage] += 1
+
+
+def _check_points(name: str, points) -> np.ndarray:
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be a finite [N,3] array, got shape {p.shape}")
+    return np.ascontiguousarray(p)
+
+
+def _check_transform(name: str, T) -> np.ndarray:
+    T = np.asarray(T, np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    return np.ascontiguousarray(T)
+

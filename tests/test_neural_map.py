@@ -1,0 +1,74 @@
+"""NeuralMap: hash map from numba, growth, dense latents, tri-state publication rules."""
+
+import numpy as np
+
+from nbx_edge import geometry as G
+from nbx_edge.neural_map import (LOGIT_SCALE, VOXEL_DECODED, VOXEL_FREE, VOXEL_UNKNOWN, NeuralMap,
+                                 block_summary, hash_lookup, quantize_logits, quantized_threshold)
+
+
+def test_hash_map_grows_and_finds_every_key():
+    m = NeuralMap(5, capacity=4, dense_capacity=2)
+    rng = np.random.default_rng(0)
+    ijk = np.unique(rng.integers(-1000, 1000, (5000, 3)), axis=0)
+    keys = G.pack_keys(ijk)
+    slots = np.concatenate([m.allocate(keys[i:i + 700]) for i in range(0, len(keys), 700)])
+    assert m.n_slots == len(keys) and np.array_equal(slots, np.arange(len(keys)))
+    assert np.array_equal(m.slots_of(keys), slots)
+    assert np.array_equal(m.allocate(keys[::-1]), slots[::-1])  # re-allocation is a lookup
+    assert m.table_keys.shape[0] >= 2 * m.n_slots
+    missing = G.pack_keys(np.array([[5000, 0, 0], [-5000, 1, 2]]))
+    assert np.all(m.slots_of(missing) == -1)
+    assert hash_lookup(m.table_keys, m.table_slots, keys[17]) == 17
+    assert np.all(m.qstate[: m.n_slots] == VOXEL_UNKNOWN)
+
+
+def test_dense_storage_accumulates_sum_and_count():
+    m = NeuralMap(5, dense_capacity=1)
+    slots = m.allocate(G.pack_keys(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]])))
+    d = m.allocate_dense(slots[[0, 2]])
+    assert list(d) == [0, 1] and m.dense[slots[1]] == -1
+    z1 = np.random.default_rng(1).normal(size=(2, 128, 6, 6, 6)).astype(np.float32)
+    z2 = np.random.default_rng(2).normal(size=(2, 128, 6, 6, 6)).astype(np.float32)
+    m.accumulate(d, z1)
+    m.accumulate(d[:1], z2[:1])
+    assert list(m.count[:2]) == [2, 1]
+    assert np.allclose(m.latent_mean(d), np.stack([(z1[0] + z2[0]) / 2, z1[1]]))
+    assert list(m.dirty_dense()) == [0, 1] and list(m.dirty_dense(1)) == [0]
+    # growing the dense arrays keeps the data
+    more = m.allocate_dense(m.allocate(G.pack_keys(np.array([[3, 3, 3], [4, 4, 4]]))))
+    assert list(more) == [2, 3] and np.allclose(m.latent_sum[0], z1[0] + z2[0])
+
+
+def test_tri_state_publication_rules():
+    m = NeuralMap(5)
+    k = G.pack_keys(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]))
+    s = m.allocate(k)
+    # frame 1: rays cross 0..3; voxel 2 held points (below threshold); voxel 3 encoded
+    d = m.allocate_dense(s[3:])
+    m.accumulate(d, np.zeros((1, 128, 6, 6, 6), np.float32))
+    m.publish(hit_slots=s[2:], observed_slots=s)
+    assert list(m.qstate[:4]) == [VOXEL_FREE, VOXEL_FREE, VOXEL_UNKNOWN, VOXEL_UNKNOWN]
+    # decoding publishes voxel 3
+    q = quantize_logits(np.full((1, 5, 5, 5), -4.0, np.float32))
+    bm, vm = block_summary(q, m.nb)
+    m.publish(dense_idx=d, logits_q=q, block_max=bm, voxel_max=vm)
+    assert m.qstate[3] == VOXEL_DECODED and not m.dirty[d[0]]
+    # a later hit in a free voxel makes it unknown again (measured surface is never free)
+    m.publish(hit_slots=s[:1], observed_slots=s)
+    assert list(m.qstate[:4]) == [VOXEL_UNKNOWN, VOXEL_FREE, VOXEL_UNKNOWN, VOXEL_DECODED]
+    counts = m.state_counts()
+    assert counts["voxels_allocated"] == 4 and counts["voxels_decoded"] == 1 and counts["voxels_free"] == 1
+
+
+def test_logit_quantization_is_conservative():
+    x = np.random.default_rng(3).uniform(-40, 40, 100000).astype(np.float32)
+    q = quantize_logits(x)
+    back = q.astype(np.float64) / LOGIT_SCALE
+    inside = np.abs(x) < 31.9
+    assert np.all(back[inside] >= x[inside]) and np.all(back[inside] - x[inside] < 1.0 / LOGIT_SCALE)
+    thr = np.log(0.05 / 0.95)
+    tq = quantized_threshold(thr)
+    assert np.all(x[q < tq] < thr)  # "free" in the quantized domain implies free in float
+    bm, vm = block_summary(q[:125].reshape(1, 5, 5, 5), 1)
+    assert bm[0, 0, 0, 0] == q[:125].max() == vm[0]

@@ -1,0 +1,111 @@
+"""Query kernels on hand-built occupancy: tri-state, is_free vs brute force, scalar == batch, rays."""
+
+import numpy as np
+import pytest
+
+from nbx_edge import geometry as G
+from nbx_edge import queries as Q
+from nbx_edge.neural_map import NeuralMap, block_summary, quantize_logits, quantized_threshold
+
+N = 10
+T = 0.1  # node spacing (voxel 1 m, 10 nodes)
+THR = quantized_threshold(np.log(0.05 / 0.95))
+ORIGIN = np.array([0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def world():
+    """Voxels x in 0..3, y,z in 0..1: (0,*,*) free, (1,*,*) decoded with a box obstacle,
+    (2,0,0) unknown (held points, never encoded), everything else absent (unknown)."""
+    m = NeuralMap(N)
+    free = [(0, j, k) for j in range(2) for k in range(2)]
+    dec = [(1, j, k) for j in range(2) for k in range(2)]
+    s_free = m.allocate(G.pack_keys(np.array(free)))
+    s_dec = m.allocate(G.pack_keys(np.array(dec)))
+    s_unk = m.allocate(G.pack_keys(np.array([(2, 0, 0)])))
+    d = m.allocate_dense(s_dec)
+    lg = np.full((4, N, N, N), -6.0, np.float32)
+    lg[0, 4:7, 3:6, 5:9] = 2.0  # obstacle in (1,0,0): nodes x 1.4..1.6, y 0.3..0.5, z 0.5..0.8
+    lg[3, 9, 9, 9] = 0.0  # single occupied node at (1.9, 1.9, 1.9)
+    q = quantize_logits(lg)
+    bm, vm = block_summary(q, m.nb)
+    m.publish(hit_slots=s_unk, observed_slots=np.concatenate([s_free, s_dec, s_unk]), dense_idx=d, logits_q=q,
+              block_max=bm, voxel_max=vm)
+    return m
+
+
+def _occ(m, pts):
+    return Q.occupancy_batch(m.query_arrays(), np.asarray(pts, np.float64), ORIGIN, T, N, THR)
+
+
+def test_occupancy_tri_state(world):
+    prob, st = _occ(world, [[0.5, 0.5, 0.5], [1.5, 0.4, 0.6], [1.2, 0.4, 0.6], [2.5, 0.5, 0.5], [7.0, 0.0, 0.0],
+                            [1.9, 1.9, 1.9], [-0.3, 0.5, 0.5]])
+    assert list(st) == [Q.FREE, Q.OCCUPIED, Q.FREE, Q.UNKNOWN, Q.UNKNOWN, Q.OCCUPIED, Q.UNKNOWN]
+    assert prob[0] == 0.0 and np.isnan(prob[3]) and np.isnan(prob[4])
+    assert prob[1] == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-3)
+    assert prob[5] == pytest.approx(0.5, abs=1e-3)
+    # nearest node: 1.449 -> node 14 (occupied), 1.351 -> node 14, 1.349 -> node 13 (free)
+    _, st = _occ(world, [[1.449, 0.4, 0.6], [1.351, 0.4, 0.6], [1.349, 0.4, 0.6]])
+    assert list(st) == [Q.OCCUPIED, Q.OCCUPIED, Q.FREE]
+
+
+def _brute_is_free(m, a, b, r, unknown_is_free):
+    R = r + T * np.sqrt(3) / 2
+    lo = np.ceil((np.minimum(a, b) - R) / T).astype(int)
+    hi = np.floor((np.maximum(a, b) + R) / T).astype(int)
+    g = np.stack(np.meshgrid(*[np.arange(l, h + 1) for l, h in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    p = g * T
+    d = b - a
+    t = np.clip(((p - a) @ d) / max(d @ d, 1e-300), 0, 1) if d @ d > 0 else np.zeros(len(p))
+    near = np.linalg.norm(p - (a + t[:, None] * d), axis=1) <= R
+    _, st = _occ(m, p[near])
+    bad = st == Q.OCCUPIED
+    if not unknown_is_free:
+        bad |= st == Q.UNKNOWN
+    return not bad.any()
+
+
+def test_is_free_matches_brute_force_and_batch(world):
+    rng = np.random.default_rng(7)
+    a = rng.uniform([-0.2, -0.2, -0.2], [2.6, 2.2, 2.2], (300, 3))
+    b = a + rng.normal(size=(300, 3)) * 0.6
+    b[:20] = a[:20]  # degenerate segments (points)
+    segs = np.stack([a, b], 1)
+    maps = world.query_arrays()
+    for r in (0.0, 0.15, 0.3):
+        for unk in (False, True):
+            batch = Q.is_free_batch(maps, segs, r, unk, ORIGIN, T, N, THR)
+            scalar = [Q.is_free_one(maps, s[0], s[1], r, unk, ORIGIN, T, N, THR) for s in segs]
+            assert list(batch) == scalar
+            ref = [_brute_is_free(world, s[0], s[1], r, unk) for s in segs]
+            assert list(batch) == ref
+            assert 0 < batch.sum() < len(segs) or unk  # the cases are not all trivial
+
+
+def test_is_free_semantics(world):
+    maps = world.query_arrays()
+
+    def free(a, b, r=0.0, unk=False):
+        return Q.is_free_one(maps, np.array(a, float), np.array(b, float), r, unk, ORIGIN, T, N, THR)
+
+    assert free([0.3, 0.5, 0.5], [0.7, 0.5, 0.5])  # inside the free voxel
+    assert not free([0.3, 0.5, 0.5], [0.7, 0.5, 0.5], r=0.4)  # radius reaches x < 0: unknown
+    assert free([0.3, 0.5, 0.5], [0.7, 0.5, 0.5], r=0.4, unk=True)
+    assert not free([1.2, 0.4, 0.6], [1.8, 0.4, 0.6])  # through the obstacle
+    assert free([1.2, 0.9, 0.6], [1.8, 0.9, 0.6])  # beside it
+    assert not free([1.2, 0.9, 0.6], [1.8, 0.9, 0.6], r=0.4)  # radius reaches it
+    assert not free([2.2, 0.5, 0.5], [2.4, 0.5, 0.5])  # voxel with unmodelled points: unknown
+    assert free([2.2, 0.5, 0.5], [2.4, 0.5, 0.5], unk=True)
+    assert not free([5, 5, 5], [5, 5, 5])  # never observed
+
+
+def test_ray_ranges(world):
+    maps = world.query_arrays()
+    dirs = np.array([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, 0, 1.0]])
+    rng_, st = Q.ray_ranges(maps, np.array([0.5, 0.4, 0.6]), dirs, 3.0, 0.05, ORIGIN, T, N, THR)
+    assert st[0] == Q.OCCUPIED and rng_[0] == pytest.approx(0.85)  # x 1.35 rounds to node 14
+    assert st[1] == Q.UNKNOWN and rng_[1] == pytest.approx(1.55)  # y 1.95 -> voxel y=2: never observed
+    assert st[2] == Q.UNKNOWN and rng_[2] == pytest.approx(0.55)
+    rng_, st = Q.ray_ranges(maps, np.array([0.5, 0.4, 0.6]), dirs[3:], 1.0, 0.05, ORIGIN, T, N, THR)
+    assert st[0] == Q.FREE and rng_[0] == pytest.approx(1.0)
