@@ -10,3 +10,121 @@ from __future__ import annotations
 import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0])
+
+
+@app.command("dump-config")
+def dump_config(
+    config: str = typer.Option(None, "--config", "-c", help="YAML file to validate and print (default: the defaults)"),
+):
+    """Print the runtime configuration (EdgeConfig) as YAML."""
+    from nbx_edge.config import ConfigError, dump_config as _dump
+
+    try:
+        typer.echo(_dump(config), nl=False)
+    except (ConfigError, OSError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+
+
+@app.command()
+def bench(
+    data: str = typer.Option(None, "--data", help="Redwood-style folder (default: ../shared data, else simulated)"),
+    frames: int = typer.Option(100, "--frames", help="frames to integrate"),
+    models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
+    precision: str = typer.Option("int8", "--precision", help="int8 | fp32"),
+    json_out: bool = typer.Option(False, "--json", help="print only the JSON report"),
+):
+    """Benchmark integration (encode, fuse, decode) and is_free on depth frames; prints JSON."""
+    from nbx_edge.bench import run_bench
+
+    run_bench(data=data, frames=frames, models=models, precision=precision, json_only=json_out)
+
+
+def _setup_logging(level: str) -> None:
+    import logging
+
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+
+
+@app.command()
+def run(
+    depth: str = typer.Option(..., "--depth", help="depth source: /dev/videoN, fifo:PATH, folder, realsense[:SERIAL]"),
+    mavlink: str = typer.Option(None, "--mavlink", help="autopilot link: udp:14550, udpin:H:P, tcp:H:P, /dev/ttyACM0,921600, x.tlog"),
+    config: str = typer.Option(None, "--config", "-c", help="YAML: sections edge, camera, mavlink, obstacle, run"),
+    models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
+    save: str = typer.Option(None, "--save", help="map file written on exit (default runs/map-DATE-TIME.nbx)"),
+    no_save: bool = typer.Option(False, "--no-save", help="do not save the map on exit"),
+    load: str = typer.Option(None, "--load", help="resume this map file"),
+    max_frames: int = typer.Option(0, "--max-frames", help="stop after N integrated frames (0: no limit)"),
+    duration: float = typer.Option(0.0, "--duration", help="stop after S seconds (0: no limit)"),
+    serve: str = typer.Option(None, "--serve", help="query service address: unix:PATH, tcp:127.0.0.1:PORT, or 'default'"),
+    rerun: str = typer.Option(None, "--rerun", help="live view (extra viz): save:PATH.rrd or connect[:ADDR]"),
+    no_obstacle: bool = typer.Option(False, "--no-obstacle-distance", help="do not send OBSTACLE_DISTANCE"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no status line"),
+    log_level: str = typer.Option("info", "--log-level", help="debug | info | warning | error"),
+):
+    """Map live: depth frames + MAVLink poses -> neural map; planners and the autopilot get answers."""
+    import json
+
+    from nbx_edge.config import ConfigError
+    from nbx_edge.run import RunConfig, RunOptions, default_save_path, run as _run
+
+    _setup_logging(log_level)
+    try:
+        cfg = RunConfig.from_yaml(config) if config else RunConfig()
+        if serve == "default":
+            from nbx_edge.service import default_address
+
+            serve = default_address()
+        opts = RunOptions(depth=depth, mavlink=mavlink, models=models, load=load,
+                          save=None if no_save else (save or default_save_path()), serve=serve,
+                          max_frames=max_frames, duration_s=duration, rerun=rerun, status=not quiet,
+                          obstacle=not no_obstacle)
+        summary, _ = _run(cfg, opts)
+    except (ConfigError, ValueError, OSError, ImportError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+@app.command()
+def poses(
+    mavlink: str = typer.Option(..., "--mavlink", help="link or log: udp:14550, tcp:H:P, /dev/ttyACM0,921600, x.tlog"),
+    count: int = typer.Option(0, "--count", "-n", help="stop after N poses (0: until the log ends / Ctrl-C)"),
+    csv: bool = typer.Option(False, "--csv", help="comma-separated output"),
+    map_frame: str = typer.Option("ned", "--map-frame", help="ned | enu"),
+    timeout: float = typer.Option(10.0, "--timeout", help="live link: give up after S seconds without a pose"),
+):
+    """Print the pose stream decoded from a MAVLink link or log (check the link before flight)."""
+    from nbx_edge.mavlink.poses import print_poses
+
+    if map_frame not in ("ned", "enu"):
+        typer.echo(f"error: --map-frame must be ned or enu, got {map_frame!r}", err=True)
+        raise typer.Exit(2)
+    try:
+        code = print_poses(mavlink, count=count, csv=csv, map_frame=map_frame, timeout_s=timeout)
+    except (ValueError, OSError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    raise typer.Exit(code)
+
+
+@app.command()
+def demo(
+    out: str = typer.Option("out/demo", "--out", help="output folder"),
+    frames: int = typer.Option(60, "--frames", help="depth frames to fly and map"),
+    models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
+    style: str = typer.Option("px4", "--autopilot", help="simulated autopilot: px4 (ODOMETRY) | ardupilot"),
+    seed: int = typer.Option(0, "--seed", help="scene and flight seed"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no status line"),
+):
+    """The whole live path with no drone: simulated autopilot (MAVLink 2 over UDP) + depth FIFO."""
+    from nbx_edge.demo import run_demo
+
+    _setup_logging("warning")
+    try:
+        run_demo(out=out, frames=frames, models=models, style=style, seed=seed, status=not quiet)
+    except (ValueError, OSError, RuntimeError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1)
