@@ -12,6 +12,7 @@ import datetime as _dt
 import json
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +44,8 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
 
     for name, (module, args, inputs, outputs, dynamic) in graph_specs(encoder, decoder, fusion).items():
         path = out_dir / f"{name}.onnx"
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")     # the TorchScript exporter's deprecation notices
             torch.onnx.export(module.eval(), args, str(path), input_names=inputs, output_names=outputs,
                               dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
         model = onnx.load(str(path))
@@ -112,8 +114,10 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_stride: int = 7) -> dict[str, 
 
 
 def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
+    import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
+    ort.set_default_logger_severity(3)     # calibration sessions warn about the tracer's scatter shapes
     for g in rt.GRAPHS:
         with tempfile.TemporaryDirectory() as tmp:
             quantize_static(str(out_dir / f"{g}.onnx"), str(out_dir / f"{g}.int8.onnx"),

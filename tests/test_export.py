@@ -1,0 +1,166 @@
+"""Export round trip on a seeded random checkpoint (no ../shared needed) and the runtime's checks."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from nbx_edge import nets as rt
+from tools.export import calib, nets_torch as nt
+from tools.export.to_onnx import OPSET
+
+
+@pytest.fixture(scope="module")
+def fp32(random_models_dir):
+    return rt.Nets.load(random_models_dir, "fp32")
+
+
+@pytest.fixture(scope="module")
+def int8(random_models_dir):
+    return rt.Nets.load(random_models_dir, "int8")
+
+
+@pytest.fixture(scope="module")
+def frame():
+    _, pts = next(calib.synthetic_frames(1, seed=7, n_points=8000))
+    return calib.crops_of_frame(pts, max_crops=3)
+
+
+def test_manifest_contents(random_models_dir):
+    m = json.loads((random_models_dir / "manifest.json").read_text())
+    assert m["format_version"] == rt.FORMAT_VERSION and m["opset"] == OPSET
+    assert m["config"]["grid"] == 24 and m["config"]["latent_shape"] == [128, 6, 6, 6]
+    assert m["config"]["voxel_size_m"] == 1.0 and m["config"]["input_size_m"] == 1.2
+    assert m["config"]["tau_occ"] == 0.05
+    for precision in ("fp32", "int8"):
+        for g in rt.GRAPHS:
+            name = m["graphs"][precision][g]
+            assert (random_models_dir / name).is_file()
+            assert m["files"][name]["sha256"] == rt.sha256_of(random_models_dir / name)
+    assert {"encoder.int8.onnx", "fusion.int8.onnx", "decoder.int8.onnx"} <= m["files"].keys()
+    agreement = m["int8"]["agreement"]
+    assert 0.5 <= agreement["agreement_at_tau_occ"] <= 1 and agreement["n_queries"] > 0
+    assert m["fp32_vs_torch_max_abs_logit"] < 1e-4
+
+
+def test_fp32_export_matches_torch(fp32, frame):
+    """The fixture exports random_backbone(0) / random_fusion(0): ORT fp32 == torch on a fresh frame."""
+    (encoder, decoder), fusion = nt.random_backbone(0), nt.random_fusion(0)
+    t = [torch.from_numpy(a) for a in (frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi)]
+    with torch.no_grad():
+        lat_t = encoder(*t)
+        fused_t = fusion(lat_t)
+        q = rt.grid_queries(frame.voxel_lo, n=9).reshape(len(frame.crop_lo), -1, 3)
+        logits_t = decoder(fused_t, t[2], t[3], torch.from_numpy(q)).numpy()
+    lat = fp32.encode(frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi)
+    assert lat.shape == (len(frame.crop_lo), 128, 6, 6, 6) and lat.dtype == np.float32
+    assert np.abs(lat - lat_t.numpy()).max() <= 5e-5 * max(1.0, np.abs(lat).max())
+    fused = fp32.fuse(lat)
+    grid = fp32.decode_grid(fused, frame.crop_lo, frame.crop_hi, frame.voxel_lo, n=9)
+    assert grid.shape == (len(frame.crop_lo), 9, 9, 9)
+    assert np.abs(grid.reshape(logits_t.shape) - logits_t).max() <= 1e-4
+
+
+def test_decode_grid_equals_decode_points(fp32, frame):
+    lat = fp32.fuse(fp32.encode(frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi))
+    grid = fp32.decode_grid(lat, frame.crop_lo, frame.crop_hi, frame.voxel_lo, size=1.0, n=25)
+    q = rt.grid_queries(frame.voxel_lo, 1.0, 25)
+    pts = fp32.decode_points(lat, frame.crop_lo, frame.crop_hi, q.reshape(len(q), -1, 3))
+    np.testing.assert_array_equal(grid.reshape(len(q), -1), pts)
+    # the grid is query_lo + k * size / n, indexed [kx, ky, kz]
+    assert np.allclose(q[0, 3, 1, 2], frame.voxel_lo[0] + np.array([3, 1, 2]) / 25, atol=1e-6)
+
+
+def test_int8_close_to_fp32(fp32, int8, frame):
+    args = (frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi)
+    a = fp32.decode_grid(fp32.fuse(fp32.encode(*args)), frame.crop_lo, frame.crop_hi, frame.voxel_lo)
+    b = int8.decode_grid(int8.fuse(int8.encode(*args)), frame.crop_lo, frame.crop_hi, frame.voxel_lo)
+    assert np.abs(a - b).mean() < 0.1 * np.abs(a).mean()
+    assert int8.precision == "int8" and int8.tau_occ == 0.05 and int8.grid == 24
+
+
+def test_batched_encode_equals_single_crops(fp32, frame):
+    lat = fp32.encode(frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi)
+    for b in range(len(frame.crop_lo)):
+        m = frame.crop_index == b
+        one = fp32.encode(frame.points[m], np.zeros(m.sum(), np.int64), frame.crop_lo[b:b + 1], frame.crop_hi[b:b + 1])
+        assert np.abs(one[0] - lat[b]).max() <= 5e-5 * max(1.0, np.abs(lat[b]).max())
+
+
+def test_empty_crop_encodes(fp32):
+    lo = np.zeros((2, 3), np.float32)
+    pts = np.full((5, 3), 0.6, np.float32)
+    lat = fp32.encode(pts, np.zeros(5, np.int64), lo, lo + 1.2)      # crop 1 gets no points
+    assert np.isfinite(lat).all() and lat.shape == (2, 128, 6, 6, 6)
+
+
+def test_bad_inputs_raise_clear_errors(fp32):
+    lo = np.zeros((1, 3), np.float32)
+    hi = lo + 1.2
+    pts = np.full((4, 3), 0.5, np.float32)
+    ci = np.zeros(4, np.int64)
+    with pytest.raises(ValueError, match="outside their crop"):
+        fp32.encode(pts + np.float32([2.0, 0, 0]), ci, lo, hi)
+    with pytest.raises(ValueError, match="crop_index out of range"):
+        fp32.encode(pts, ci + 1, lo, hi)
+    with pytest.raises(ValueError, match="points: expected shape"):
+        fp32.encode(pts[:, :2], ci, lo, hi)
+    with pytest.raises(ValueError, match="NaN"):
+        fp32.encode(np.where(pts == pts, np.nan, pts).astype(np.float32), ci, lo, hi)
+    with pytest.raises(ValueError, match="crop_index: expected an integer"):
+        fp32.encode(pts, ci.astype(np.float32), lo, hi)
+    with pytest.raises(ValueError, match="latent_mean: expected shape"):
+        fp32.fuse(np.zeros((1, 64, 6, 6, 6), np.float32))
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        fp32.decode_points(np.zeros((2, 128, 6, 6, 6), np.float32), lo, hi, np.zeros((1, 3, 3), np.float32))
+    with pytest.raises(ValueError, match="precision"):
+        rt.Nets.load(fp32.model_dir, "fp16")
+
+
+def test_manifest_hash_mismatch_names_file(random_models_dir, tmp_path):
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    expected = json.loads((d / "manifest.json").read_text())["files"]["decoder.int8.onnx"]["sha256"]
+    with open(d / "decoder.int8.onnx", "r+b") as f:
+        f.seek(100)
+        byte = f.read(1)
+        f.seek(100)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    rt.Nets.load(d, "fp32")                    # the fp32 files are intact
+    with pytest.raises(rt.ModelError, match=rf"decoder\.int8\.onnx: sha256 mismatch: manifest expects {expected}"):
+        rt.Nets.load(d, "int8")
+    (d / "fusion.onnx").unlink()
+    with pytest.raises(rt.ModelError, match=r"fusion\.onnx missing"):
+        rt.Nets.load(d, "fp32")
+    (d / "manifest.json").unlink()
+    with pytest.raises(rt.ModelError, match="manifest.json not found"):
+        rt.Nets.load(d, "fp32")
+
+
+def test_default_model_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv("NBX_EDGE_MODELS", str(tmp_path))
+    assert rt.default_model_dir() == tmp_path
+    monkeypatch.delenv("NBX_EDGE_MODELS")
+    assert rt.default_model_dir().parts[-2:] == ("models", "default")
+
+
+def test_sample_volume_matches_grid_sample():
+    g = torch.Generator().manual_seed(0)
+    vol = torch.randn(2, 5, 24, 24, 24, generator=g)
+    pn = torch.rand(2, 300, 3, generator=g) * 1.4 - 0.2        # includes points beyond the border
+    pn[0, :3] = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 0.5, 0.0]])
+    ref = nt.Decoder.sample_features(vol, pn).numpy()
+    got = rt.sample_volume(vol.numpy(), pn.numpy())
+    assert np.abs(ref - got).max() <= 1e-6
+
+
+def test_cli_help():
+    r = subprocess.run([sys.executable, "tools/export/to_onnx.py", "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0 and "--backbone" in r.stdout and "--calib" in r.stdout
