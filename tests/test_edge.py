@@ -1,0 +1,301 @@
+"""Edge end to end on simulated depth frames with real exported nets (onnxruntime) and numba."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from nbx_edge import Edge, EdgeConfig
+from nbx_edge.edge import FREE, OCCUPIED, UNKNOWN
+from nbx_edge.frames import R_ENU_NED, make_transform
+from nbx_edge.mapfile import MapFileError
+
+N_FRAMES = 3
+
+
+@pytest.fixture(scope="module")
+def sim():
+    from nbx_edge.sim import DepthCamera, make_flight, make_scene, simulate_frames
+
+    scene = make_scene(seed=0, kind="room")
+    flight = make_flight(scene, seed=0, duration_s=2.0, camera_rate_hz=3.0)
+    cam = DepthCamera(seed=0)
+    frames = list(simulate_frames(scene, flight, cam))[:N_FRAMES]
+    return scene, cam.intrinsics, frames
+
+
+@pytest.fixture(scope="module")
+def nets(random_models_dir):
+    from nbx_edge.nets import Nets, read_manifest
+
+    precision = "int8" if "int8" in read_manifest(random_models_dir)["graphs"] else "fp32"
+    return Nets.load(random_models_dir, precision=precision)
+
+
+def _edge(nets, frames, intr, n=N_FRAMES, **kw):
+    e = Edge(EdgeConfig(map_frame="enu", **kw), models=nets)
+    for f in frames[:n]:
+        e.integrate(f.depth_mm, f.T_world_cam, intr, stamp=f.stamp_s)
+    e.flush()
+    return e
+
+
+@pytest.fixture(scope="module")
+def edge(nets, sim):
+    _, intr, frames = sim
+    return _edge(nets, frames, intr)
+
+
+def _probe_points(sim, n=4000, seed=0):
+    scene, _, _ = sim
+    lo, hi = scene.bounds_m
+    return np.random.default_rng(seed).uniform(lo - 1.0, hi + 1.0, (n, 3))
+
+
+def test_integrate_allocates_tri_state(edge, sim):
+    s = edge.stats()
+    assert s["frames"] == N_FRAMES and s["voxels_encoded"] > 0 and s["voxels_dirty"] == 0
+    assert s["voxels_decoded"] == s["voxels_encoded"] and s["voxels_free"] > 0
+    assert s["voxels_allocated"] == s["voxels_decoded"] + s["voxels_free"] + s["voxels_unknown"]
+    prob, st = edge.occupancy(_probe_points(sim))
+    assert set(np.unique(st)) <= {UNKNOWN, FREE, OCCUPIED} and (st == UNKNOWN).any() and (st == FREE).any()
+    assert np.all(np.isnan(prob[st == UNKNOWN])) and np.all(prob[st == FREE] < edge.tau_occ)
+    assert np.all(prob[st == OCCUPIED] >= edge.tau_occ)
+    far = np.array([[100.0, 100.0, 1.0], [101.0, 100.0, 1.0]])
+    assert edge.occupancy(far)[1].tolist() == [UNKNOWN, UNKNOWN]
+    assert not edge.is_free(far) and edge.is_free(far, unknown_is_free=True)
+    # sensor positions: allocated by the rays that start there, so never unknown
+    _, _, frames = sim
+    cams = np.array([f.T_world_cam[:3, 3] for f in frames])
+    m_state = edge.map.qstate[edge.map.slots_of(_keys_of(edge, cams))]
+    assert np.all(m_state > 0) or np.all(edge.map.hit[edge.map.slots_of(_keys_of(edge, cams))][m_state == 0])
+
+
+def _keys_of(edge, pts_map):
+    from nbx_edge import geometry as G
+
+    pn = G.transform_points_f64(edge.config.network_from_map, np.asarray(pts_map, float))
+    return G.pack_keys(np.floor((pn - edge._origin) / edge.config.voxel_size_m).astype(np.int64))
+
+
+def test_scalar_and_batch_agree(edge, sim):
+    rng = np.random.default_rng(1)
+    a = _probe_points(sim, 200, seed=2)
+    segs = np.stack([a, a + rng.normal(size=a.shape)], 1)
+    for r in (0.0, 0.3):
+        for unk in (False, True):
+            batch = edge.is_free_batch(segs, radius=r, unknown_is_free=unk)
+            assert batch.tolist() == [edge.is_free(s, radius=r, unknown_is_free=unk) for s in segs]
+    p, s = edge.occupancy(a)
+    for i in range(0, 200, 17):
+        pi, si = edge.occupancy(a[i:i + 1])
+        assert si[0] == s[i] and (np.isnan(pi[0]) and np.isnan(p[i]) or pi[0] == p[i])
+
+
+def test_ray_ranges_consistent_with_occupancy(edge, sim):
+    _, _, frames = sim
+    o = frames[-1].T_world_cam[:3, 3]
+    ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    dirs = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], 1)
+    rng_, st = edge.ray_ranges(o, dirs * 3.0, max_range_m=5.0, step_m=0.05)
+    assert rng_.shape == (72,) and np.all((rng_ >= 0) & (rng_ <= 5.0))
+    hit = st != FREE
+    _, s_at = edge.occupancy(o + dirs[hit] * rng_[hit, None])
+    assert np.array_equal(s_at, st[hit])
+    with pytest.raises(ValueError, match="non-zero"):
+        edge.ray_ranges(o, np.zeros((1, 3)), 5.0)
+
+
+def test_map_frame_conventions_agree(nets, sim, edge):
+    """The same flight given in NED instead of ENU builds the same map (network frame inside)."""
+    _, intr, frames = sim
+    T_ned_enu = make_transform(R_ENU_NED.T)
+    e = Edge(EdgeConfig(map_frame="ned"), models=nets)
+    e.integrate(frames[0].depth_mm, T_ned_enu @ frames[0].T_world_cam, intr)
+    e.flush()
+    ref = _edge(nets, frames, intr, n=1)
+    p = _probe_points(sim, 2000)
+    pa, sa = ref.occupancy(p)
+    pb, sb = e.occupancy(p @ T_ned_enu[:3, :3].T)
+    assert np.array_equal(sa, sb)
+    assert np.allclose(np.nan_to_num(pa), np.nan_to_num(pb), atol=1e-6)
+
+
+def test_bad_input_is_refused_and_loses_nothing(edge, sim):
+    _, intr, frames = sim
+    before = edge.stats()
+    f = frames[0]
+    with pytest.raises(ValueError, match="depth must be"):
+        edge.integrate(f.depth_mm[:-1], f.T_world_cam, intr)
+    with pytest.raises(ValueError, match="uint16"):
+        edge.integrate(f.depth_mm.astype(np.int32), f.T_world_cam, intr)
+    with pytest.raises(ValueError, match="rigid"):
+        edge.integrate(f.depth_mm, f.T_world_cam * 2, intr)
+    with pytest.raises(ValueError, match="finite"):
+        edge.integrate_points(np.array([[0, 0, np.nan]]), np.zeros(3))
+    with pytest.raises(ValueError, match="segment"):
+        edge.is_free(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="radius"):
+        edge.is_free(np.zeros((2, 3)), radius=-1)
+    assert edge.stats()["frames"] == before["frames"] and edge.stats()["voxels_allocated"] == before["voxels_allocated"]
+
+
+def test_save_load_round_trip_and_corrupt_file(edge, nets, sim, tmp_path):
+    _, intr, frames = sim
+    p = tmp_path / "map.nbxmap"
+    edge.save(p)
+    e2 = Edge.load(p, models=nets)
+    pts = _probe_points(sim, 3000, seed=4)
+    a, b = edge.occupancy(pts), e2.occupancy(pts)
+    assert np.array_equal(a[1], b[1]) and np.array_equal(np.nan_to_num(a[0]), np.nan_to_num(b[0]))
+    segs = np.stack([pts[:300], pts[300:600]], 1)
+    assert np.array_equal(edge.is_free_batch(segs, 0.3), e2.is_free_batch(segs, 0.3))
+    s1, s2 = edge.stats(), e2.stats()
+    for k in ("frames", "voxels_allocated", "voxels_encoded", "voxels_free", "voxels_decoded", "voxels_unknown"):
+        assert s1[k] == s2[k], k
+    # a loaded map keeps integrating exactly like the original (same sampling stream)
+    e1 = _edge(nets, frames, intr, n=1)
+    e1.save(p)
+    e3 = Edge.load(p, models=nets)
+    for e in (e1, e3):
+        e.integrate(frames[1].depth_mm, frames[1].T_world_cam, intr)
+        e.flush()
+    n = e1.map.n_dense
+    assert e3.map.n_dense == n
+    assert np.array_equal(e1.map.latent_sum[:n], e3.map.latent_sum[:n])
+    assert np.array_equal(e1.map.logits[:n], e3.map.logits[:n])
+    # corrupt file: refused, left as it was
+    raw = bytearray(p.read_bytes())
+    raw[len(raw) // 3] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    with pytest.raises(MapFileError, match="checksum"):
+        Edge.load(p, models=nets)
+    assert p.read_bytes() == bytes(raw)
+
+
+def test_export_mesh(edge, tmp_path):
+    from nbx_edge.sim.ply import read_ply
+
+    info = edge.export_mesh(tmp_path / "m.ply")
+    v, f = read_ply(tmp_path / "m.ply")
+    assert info == {"vertices": len(v), "faces": len(f)} and len(f) > 0
+    # vertices lie within the decoded voxels' box (+ one node), in the map frame
+    from nbx_edge import geometry as G
+
+    ijk = G.unpack_keys(edge.map.dense_keys[: edge.map.n_dense])
+    vn = v @ edge.config.network_from_map[:3, :3].T + edge.config.network_from_map[:3, 3]
+    lo = edge._origin + ijk.min(0) * 1.0 - 0.05
+    hi = edge._origin + (ijk.max(0) + 1) * 1.0 + 0.05
+    assert np.all((vn >= lo) & (vn <= hi))
+
+
+def test_other_paper_settings(nets, sim):
+    """0.5 m voxels with 0.7 m input volumes and 16^3 queries, without retraining."""
+    _, intr, frames = sim
+    e = _edge(nets, frames, intr, n=1, voxel_size_m=0.5, input_size_m=0.7, queries_per_axis=16)
+    s = e.stats()
+    assert s["voxels_decoded"] > 0 and e.map.logits.shape[1:] == (16, 16, 16)
+    # decode_points at grid nodes reproduces the stored grid (arbitrary query density)
+    from nbx_edge import geometry as G
+
+    from nbx_edge.nets import grid_queries
+
+    d = 0
+    qlo, _, _, _ = G.voxel_bounds(G.unpack_keys(e.map.dense_keys[d:d + 1]), e._origin, 0.5, 0.7)
+    k = np.array([[0, 0, 0], [3, 7, 15], [15, 15, 15], [8, 2, 11]])
+    p_net = grid_queries(qlo, 0.5, 16)[0][tuple(k.T)].astype(np.float64)  # the decoder's exact nodes
+    p_map = p_net @ e.config.map_from_network[:3, :3].T  # ENU <-> network is an exact permutation
+    lg = e.decode_points(p_map)
+    stored = e.map.logits[d][tuple(k.T)] / 1024.0
+    assert np.all(stored >= lg - 1e-6) and np.allclose(lg, stored, atol=1e-3)
+    assert np.isnan(e.decode_points(np.array([[500.0, 0, 0]])))[0]
+
+
+def test_decode_budget_and_flush(nets, sim):
+    _, intr, frames = sim
+    e = Edge(EdgeConfig(map_frame="enu", decode_max_voxels_per_frame=1), models=nets)
+    r = e.integrate(frames[0].depth_mm, frames[0].T_world_cam, intr)
+    assert r["voxels_decoded"] == 1 and e.stats()["voxels_dirty"] == r["voxels_encoded"] - 1
+    # encoded but not yet decoded voxels are unknown, never free
+    unk = e.stats()["voxels_unknown"]
+    assert unk >= r["voxels_encoded"] - 1
+    assert e.flush() == r["voxels_encoded"] - 1 and e.stats()["voxels_dirty"] == 0
+
+
+class GatedNets:
+    """The real nets, with encode/decode_grid held at a gate (to prove queries don't wait)."""
+
+    def __init__(self, nets):
+        self.nets = nets
+        self.tau_occ = nets.tau_occ
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def encode(self, *a, **k):
+        self.entered.set()
+        assert self.release.wait(30)
+        return self.nets.encode(*a, **k)
+
+    def __getattr__(self, name):
+        return getattr(self.nets, name)
+
+
+def test_queries_never_wait_for_a_frame(edge, sim):
+    _, intr, frames = sim
+    gated = GatedNets(edge.nets)
+    e = Edge(EdgeConfig(map_frame="enu"), models=gated)
+    gated.release.set()
+    e.integrate(frames[0].depth_mm, frames[0].T_world_cam, intr)
+    gated.release.clear()
+    gated.entered.clear()
+    pts = _probe_points(sim, 500)
+    before = e.occupancy(pts)
+    t = threading.Thread(target=e.integrate, args=(frames[1].depth_mm, frames[1].T_world_cam, intr))
+    t.start()
+    assert gated.entered.wait(30)  # the writer is inside encode now, and blocked there
+    during = e.occupancy(pts)  # must return while the frame is in flight
+    free = e.is_free(np.array([pts[0], pts[1]]), radius=0.3)
+    assert np.array_equal(before[1], during[1]) and isinstance(free, bool)
+    gated.release.set()
+    t.join(30)
+    assert not t.is_alive() and e.stats()["frames"] == 2
+
+
+def test_no_torn_state_under_concurrent_queries(nets, sim):
+    """Every answer during integration equals the map after some whole number of frames."""
+    _, intr, frames = sim
+    pts = _probe_points(sim, 3000, seed=9)
+    cfg = dict(map_frame="enu")
+    ref = Edge(EdgeConfig(**cfg), models=nets)
+    states = [ref.occupancy(pts)[1].tobytes()]
+    for f in frames[:2]:
+        ref.integrate(f.depth_mm, f.T_world_cam, intr)
+        states.append(ref.occupancy(pts)[1].tobytes())
+    e = Edge(EdgeConfig(**cfg), models=nets)
+    seen, errors = [[], []], []
+    done = threading.Event()
+
+    def reader(out):
+        try:
+            while not done.is_set():
+                out.append(e.occupancy(pts)[1].tobytes())
+                e.is_free_batch(np.stack([pts[:50], pts[50:100]], 1), radius=0.3)
+        except Exception as ex:  # pragma: no cover - reported below
+            errors.append(ex)
+
+    threads = [threading.Thread(target=reader, args=(out,)) for out in seen]
+    for t in threads:
+        t.start()
+    for f in frames[:2]:
+        e.integrate(f.depth_mm, f.T_world_cam, intr)
+        time.sleep(0.05)
+    done.set()
+    for t in threads:
+        t.join(10)
+    assert not errors
+    for out in seen:
+        idx = [states.index(s) if s in states else -1 for s in out]
+        assert len(idx) >= 2 and min(idx) >= 0  # no answer mixes two frames
+        assert idx == sorted(idx)  # and the map only moves forward
+    assert e.occupancy(pts)[1].tobytes() == states[-1]
