@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -199,23 +200,37 @@ def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None,
     fifo = tmp / "depth.fifo"
     os.mkfifo(fifo, 0o600)
     port = free_udp_port()
-    t0 = time.monotonic() + 3.0  # flight time 0: leaves time for the link to come up
+    t0_file = tmp / "t0"
     env = dict(os.environ)
     procs = []
     record = tmp / "autopilot.json"
     try:
         procs.append(subprocess.Popen([sys.executable, "-m", "nbx_edge.mavlink.sim_autopilot", "--connect",
                                        f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "trajectory.npz"),
-                                       "--style", style, "--t0", repr(t0), "--record", str(record),
+                                       "--style", style, "--t0-file", str(t0_file), "--record", str(record),
                                        "--duration", str(time_limit_s + 30)], env=env))
         procs.append(subprocess.Popen([sys.executable, "-m", "nbx_edge.depth.sim_device", "--fifo", str(fifo),
                                        "--scene-seed", str(seed), "--camera-seed", str(seed), "--poses",
-                                       str(tmp / "camera.npz"), "--t0", repr(t0)], env=env))
+                                       str(tmp / "camera.npz"), "--t0-file", str(t0_file)], env=env))
+
+        def start_flight(runner) -> None:
+            """Flight time 0 once poses flow (the autopilot hovers and streams until then)."""
+            end = time.monotonic() + 30.0
+            while len(runner.link.buffer) < 5 and time.monotonic() < end:
+                if any(p.poll() is not None for p in procs):
+                    raise RuntimeError("a simulator process exited early")
+                time.sleep(0.05)
+            if len(runner.link.buffer) < 5:
+                raise RuntimeError("the simulated autopilot sent no poses within 30 s")
+            (tmp / "t0.tmp").write_text(repr(time.monotonic() + 0.5))
+            os.replace(tmp / "t0.tmp", t0_file)
+
         opts = RunOptions(depth=f"fifo:{fifo}", mavlink=f"udpin:127.0.0.1:{port}", save=str(out_dir / "map.nbx"),
                           max_frames=n, duration_s=max(10.0, time_limit_s - (time.monotonic() - t_start)),
-                          status=status, edge=edge)
+                          status=status, edge=edge, on_ready=start_flight)
         runner = Runner(cfg, opts)
         run_summary = runner.run()
+        ap = json.loads(record.read_text()) if record.exists() else {}
     finally:
         for p in procs:
             if p.poll() is None:
@@ -225,7 +240,9 @@ def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None,
                 p.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 p.kill()
-    ap = json.loads(record.read_text()) if record.exists() else {}
+        if procs and procs[0].returncode in (0, -15):  # terminated cleanly: its final record is on disk
+            ap = json.loads(record.read_text()) if record.exists() else {}
+        shutil.rmtree(tmp, ignore_errors=True)
     span = (ap.get("obstacle_distance_last_s") or 0) - (ap.get("obstacle_distance_first_s") or 0)
     ap_summary = {
         "style": style,
@@ -262,7 +279,4 @@ def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     _table(summary)
-    for f in tmp.iterdir():
-        f.unlink()
-    tmp.rmdir()
     return summary

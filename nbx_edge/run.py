@@ -159,6 +159,7 @@ class RunOptions:
     status: bool = True
     obstacle: bool = True
     edge: object | None = None  # an already built Edge to map into (instead of models/load)
+    on_ready: object | None = None  # callback(runner) once the link, source and map are up
 
 
 class Runner:
@@ -332,6 +333,8 @@ class Runner:
         old = self._install_signals()
         try:
             self._open()
+            if self.opt.on_ready is not None:
+                self.opt.on_ready(self)
             self._started = time.monotonic()
             pending: deque = deque()
             end_of_stream = False

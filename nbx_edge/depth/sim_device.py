@@ -1,7 +1,7 @@
 """A simulated depth device: renders a sim flight's camera poses and writes them to a FIFO in the
 raw frame format (:mod:`nbx_edge.depth.rawstream`), like a camera driver would.
 
-Frame i has capture time ``t0 + camera_stamps_s[i]`` (CLOCK_MONOTONIC) and is written once that
+Frame i has capture time ``t0 + camera_stamps_s[i]`` (``--t0`` or the number in ``--t0-file``) (CLOCK_MONOTONIC) and is written once that
 time has passed (plus ``--latency-s``); writes block while the reader is busy (back-pressure),
 so every frame arrives, late if need be, with its true capture stamp.
 
@@ -29,7 +29,8 @@ def main(argv=None) -> int:
     p.add_argument("--scene-kind", default="room")
     p.add_argument("--camera-seed", type=int, default=0)
     p.add_argument("--poses", required=True)
-    p.add_argument("--t0", type=float, required=True, help="CLOCK_MONOTONIC seconds of flight time 0")
+    p.add_argument("--t0", type=float, default=None, help="CLOCK_MONOTONIC seconds of flight time 0")
+    p.add_argument("--t0-file", default=None, help="wait for this file and read t0 from it")
     p.add_argument("--latency-s", type=float, default=0.05)
     args = p.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
@@ -41,10 +42,16 @@ def main(argv=None) -> int:
     with np.load(args.poses) as z:
         stamps, poses = z["camera_stamps_s"], z["T_world_cam"]
     fd = os.open(args.fifo, os.O_WRONLY)  # blocks until the reader opens its end
+    t0 = args.t0
+    while t0 is None:
+        try:
+            t0 = float(open(args.t0_file).read())
+        except (OSError, ValueError):
+            time.sleep(0.02)
     try:
         for i, (t, T) in enumerate(zip(stamps, poses)):
             depth = camera.render(scene, T)
-            capture = args.t0 + float(t)
+            capture = t0 + float(t)
             wait = capture + args.latency_s - time.monotonic()
             if wait > 0:
                 time.sleep(wait)

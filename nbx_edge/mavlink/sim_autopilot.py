@@ -10,7 +10,8 @@ every second. Faults for tests: ``--drop-streams-at`` (forget all requested rate
 restarts from 0).
 
 Trajectory file (.npz): ``t_s`` [N] flight time, ``p_ned`` [N,3] metres, ``q`` [N,4] (w,x,y,z)
-body FRD -> NED. Flight time 0 is ``--t0`` on CLOCK_MONOTONIC (shared by all processes).
+body FRD -> NED. Flight time 0 is ``--t0`` on CLOCK_MONOTONIC (shared by all processes), or the
+number written to ``--t0-file`` (the vehicle hovers at the start until that file appears).
 
     python -m nbx_edge.mavlink.sim_autopilot --connect udpout:127.0.0.1:14550 --trajectory t.npz
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import time
@@ -59,8 +61,11 @@ class SimAutopilot:
             self.traj = {k: np.asarray(z[k], dtype=np.float64) for k in ("t_s", "p_ned", "q")}
         self.ml = mavlink()
         self.link = mavutil().mavlink_connection(args.connect, source_system=args.system_id, source_component=1, dialect="common")
-        self.t0 = args.t0 if args.t0 is not None else time.monotonic()
-        self.boot = self.t0 - args.boot_offset_s  # autopilot booted this long before the flight
+        start = time.monotonic()
+        self.t0 = args.t0 if args.t0 is not None else (math.inf if args.t0_file else start)
+        # The autopilot booted boot_offset_s before the flight (or before it started, while it
+        # waits for --t0-file).
+        self.boot = (self.t0 if math.isfinite(self.t0) else start) - args.boot_offset_s
         self.intervals: dict[int, float] = {mid: 0.0 for mid in STREAMABLE}
         if args.stream_rate_hz > 0:
             for mid in self._native():
@@ -128,19 +133,27 @@ class SimAutopilot:
             ok = mid in STREAMABLE
             if ok:
                 self.intervals[mid] = 0.0 if interval_us < 0 else (1.0 / 50 if interval_us == 0 else interval_us * 1e-6)
-            self.record["requests"].append(dict(t=now - self.t0, id=mid, interval_us=interval_us))
+            self.record["requests"].append(dict(t=now - self.t0 if math.isfinite(self.t0) else None, id=mid, interval_us=interval_us))
             self.link.mav.send(ml.MAVLink_command_ack_message(
                 msg.command, ml.MAV_RESULT_ACCEPTED if ok else ml.MAV_RESULT_UNSUPPORTED))
         elif name == "OBSTACLE_DISTANCE":
             r = self.record
             r["obstacle_distance"] += 1
-            r["obstacle_distance_first_s"] = r["obstacle_distance_first_s"] or now - self.t0
-            r["obstacle_distance_last_s"] = now - self.t0
+            r["obstacle_distance_first_s"] = r["obstacle_distance_first_s"] or now
+            r["obstacle_distance_last_s"] = now
             r["last_obstacle_distance"] = dict(
                 system=msg.get_srcSystem(), component=msg.get_srcComponent(), time_usec=msg.time_usec,
                 sensor_type=msg.sensor_type, distances=list(msg.distances), increment=msg.increment,
                 min_distance=msg.min_distance, max_distance=msg.max_distance, increment_f=msg.increment_f,
                 angle_offset=msg.angle_offset, frame=msg.frame)
+
+    def _poll_t0_file(self) -> None:
+        if math.isfinite(self.t0) or not self.args.t0_file or not os.path.exists(self.args.t0_file):
+            return
+        try:
+            self.t0 = float(open(self.args.t0_file).read())
+        except ValueError:
+            pass  # partially written: next time
 
     def faults(self, now: float) -> None:
         t, a = now - self.t0, self.args
@@ -174,6 +187,7 @@ class SimAutopilot:
                                              ml.MAV_AUTOPILOT_PX4 if self.args.style == "px4" else ml.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                              ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, ml.MAV_STATE_ACTIVE)
                 next_hb = now + 1.0
+            self._poll_t0_file()
             self.faults(now)
             for mid, period in self.intervals.items():
                 if period <= 0:
@@ -187,7 +201,8 @@ class SimAutopilot:
             if now >= next_rec:
                 self.write_record()
                 next_rec = now + 1.0
-            self.link.select(0.002)
+            due = [next_hb, next_rec] + [self.next_send.get(m, now) for m, per in self.intervals.items() if per > 0]
+            self.link.select(min(0.02, max(0.0, min(due) - time.monotonic())))
         self.write_record()
 
 
@@ -198,6 +213,7 @@ def main(argv=None) -> None:
     p.add_argument("--style", choices=("px4", "ardupilot"), default="px4")
     p.add_argument("--system-id", type=int, default=1)
     p.add_argument("--t0", type=float, default=None, help="CLOCK_MONOTONIC seconds of flight time 0")
+    p.add_argument("--t0-file", default=None, help="read t0 from this file once it appears (hover until then)")
     p.add_argument("--boot-offset-s", type=float, default=7.25)
     p.add_argument("--stream-rate-hz", type=float, default=0.0, help="stream the native pose messages unasked")
     p.add_argument("--duration", type=float, default=120.0)
