@@ -113,7 +113,7 @@ def poses(
 @app.command()
 def demo(
     out: str = typer.Option("out/demo", "--out", help="output folder"),
-    frames: int = typer.Option(60, "--frames", help="depth frames to fly and map"),
+    frames: int = typer.Option(30, "--frames", help="depth frames to fly and map (5 per second of flight)"),
     models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
     style: str = typer.Option("px4", "--autopilot", help="simulated autopilot: px4 (ODOMETRY) | ardupilot"),
     seed: int = typer.Option(0, "--seed", help="scene and flight seed"),
