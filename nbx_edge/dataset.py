@@ -56,7 +56,7 @@ def read_depth_png(path, intrinsics: Intrinsics | None = None) -> np.ndarray:
 
     path = Path(path)
     try:
-        img = iio.imread(path)
+        img = iio.imread(path, plugin="pillow")
     except Exception as e:  # imageio raises many kinds; keep the file name in front
         raise ValueError(f"{path}: cannot read depth PNG ({e})") from e
     if img.dtype != np.uint16 or img.ndim != 2:
@@ -73,7 +73,7 @@ def write_depth_png(path, depth_mm: np.ndarray) -> None:
     d = np.asarray(depth_mm)
     if d.dtype != np.uint16 or d.ndim != 2:
         raise ValueError(f"{path}: depth must be uint16 [H,W], got {d.dtype} {d.shape}")
-    iio.imwrite(Path(path), d)
+    iio.imwrite(Path(path), d, plugin="pillow")
 
 
 def read_pose(path, rigid_tol: float = 1e-4) -> np.ndarray:

@@ -20,9 +20,10 @@ import numpy as np
 from numba import njit, prange
 
 from nbx_edge.intrinsics import PRIMESENSE, Intrinsics
-from nbx_edge.sim.primitives import BOX, SPHERE, prim_normal, prim_ray
+from nbx_edge.sim.primitives import BOX, CAPSULE, SPHERE, prim_normal
 
 _Z_NEAR_M = 1e-3
+_FAST = {"nsz", "arcp", "contract", "afn"}  # no nnan/ninf: the kernels use inf as "no hit"
 _BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
 _BOX_EDGES = np.array([[i, j] for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1], dtype=np.int64)
 
@@ -121,9 +122,119 @@ def _bin_tiles(rect, near, W, H, tile):
     return start, items
 
 
-@njit(cache=True, parallel=True)
+N_COEF = 20
+
+
+@njit(cache=True)
+def _ray_coefficients(kinds, pc):
+    """Per-primitive constants [P, N_COEF] of the ray tests for rays from the camera origin
+    (camera frame), so that a test costs a few multiply-adds per pixel."""
+    P = kinds.shape[0]
+    co = np.zeros((P, N_COEF))
+    for i in range(P):
+        p = pc[i]
+        if kinds[i] == BOX:
+            for a in range(3):
+                # box axis a in camera coordinates: column a of R
+                ax, ay, az = p[6 + a], p[9 + a], p[12 + a]
+                co[i, 3 * a], co[i, 3 * a + 1], co[i, 3 * a + 2] = ax, ay, az
+                co[i, 9 + a] = -(ax * p[0] + ay * p[1] + az * p[2])  # local origin
+                co[i, 12 + a] = p[3 + a]
+        elif kinds[i] == SPHERE:
+            co[i, 0:3] = p[0:3]
+            co[i, 3] = p[0] * p[0] + p[1] * p[1] + p[2] * p[2] - p[6] * p[6]
+        else:
+            a, b, r = p[0:3], p[3:6], p[6]
+            ba = b - a
+            baba = ba[0] * ba[0] + ba[1] * ba[1] + ba[2] * ba[2]
+            baoc = -(ba[0] * a[0] + ba[1] * a[1] + ba[2] * a[2])
+            ococ = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+            co[i, 0:3] = a
+            co[i, 3:6] = b
+            co[i, 6:9] = ba
+            co[i, 9] = baba
+            co[i, 10] = baoc
+            co[i, 11] = baba * ococ - baoc * baoc - r * r * baba
+            co[i, 12] = r * r
+            co[i, 13] = ococ - r * r
+            co[i, 14] = b[0] * b[0] + b[1] * b[1] + b[2] * b[2] - r * r
+    return co
+
+
+@njit(cache=True, inline="always", fastmath=_FAST)
+def _sphere_t(cx, cy, cz, c2, dx, dy, dz, dd):
+    """Entry t of the ray t d (from the origin) into a sphere with |c|^2 - r^2 = c2."""
+    if c2 <= 0.0:
+        return np.inf
+    b = -(cx * dx + cy * dy + cz * dz)
+    h = b * b - dd * c2
+    if h < 0.0:
+        return np.inf
+    t = (-b - math.sqrt(h)) / dd
+    return t if t > 0.0 else np.inf
+
+
+@njit(cache=True, inline="always", fastmath=_FAST)
+def _ray_t(kind, co, dx, dy, dd):
+    """Entry depth t of the ray t (dx, dy, 1) from the camera origin into one primitive."""
+    if kind == BOX:
+        t_near = -np.inf
+        t_far = np.inf
+        for a in range(3):
+            ld = co[3 * a] * dx + co[3 * a + 1] * dy + co[3 * a + 2]
+            lo = co[9 + a]
+            h = co[12 + a]
+            if ld == 0.0:
+                if abs(lo) >= h:
+                    return np.inf
+                continue
+            inv = 1.0 / ld
+            t1 = (-h - lo) * inv
+            t2 = (h - lo) * inv
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > t_near:
+                t_near = t1
+            if t2 < t_far:
+                t_far = t2
+            if t_near > t_far:
+                return np.inf
+        return t_near if t_near > 0.0 else np.inf
+    if kind == SPHERE:
+        return _sphere_t(co[0], co[1], co[2], co[3], dx, dy, 1.0, dd)
+    bard = co[6] * dx + co[7] * dy + co[8]
+    baba, baoc = co[9], co[10]
+    k2 = baba * dd - bard * bard
+    k1 = -baba * (co[0] * dx + co[1] * dy + co[2]) - baoc * bard
+    if k2 > 1e-12 * baba * dd:
+        h = k1 * k1 - k2 * co[11]
+        if h < 0.0:
+            return np.inf
+        t = (-k1 - math.sqrt(h)) / k2
+        y = baoc + t * bard
+        if 0.0 < y < baba:
+            return t if t > 0.0 else np.inf
+    if kind == CAPSULE:
+        return min(_sphere_t(co[0], co[1], co[2], co[13], dx, dy, 1.0, dd), _sphere_t(co[3], co[4], co[5], co[14], dx, dy, 1.0, dd))
+    # flat caps of a cylinder: planes at axial coordinate 0 and baba
+    best = np.inf
+    if bard != 0.0:
+        for cap in range(2):
+            t = (cap * baba - baoc) / bard
+            if t <= 0.0 or t >= best:
+                continue
+            ex = t * dx - co[0] - cap * co[6]
+            ey = t * dy - co[1] - cap * co[7]
+            ez = t - co[2] - cap * co[8]
+            if ex * ex + ey * ey + ez * ez < co[12]:
+                best = t
+    return best
+
+
+@njit(cache=True, parallel=True, fastmath=_FAST)
 def _cast(kinds, params_cam, near, start, items, fx, fy, cx, cy, W, H, tile):
     """Depth z [H,W] float32 (0 = miss) and |cos incidence| [H,W] float32 per pixel."""
+    co = _ray_coefficients(kinds, params_cam)
     depth = np.zeros((H, W), dtype=np.float32)
     cos_inc = np.zeros((H, W), dtype=np.float32)
     tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
@@ -136,36 +247,28 @@ def _cast(kinds, params_cam, near, start, items, fx, fy, cx, cy, W, H, tile):
             dy = (v - cy) / fy
             for u in range(tx * tile, min((tx + 1) * tile, W)):
                 dx = (u - cx) / fx
+                dd = dx * dx + dy * dy + 1.0
                 best = np.inf
                 best_j = -1
                 for m in range(s, e):
                     j = items[m]
                     if near[j] >= best:
                         break
-                    t = prim_ray(kinds[j], params_cam[j], 0.0, 0.0, 0.0, dx, dy, 1.0)
+                    t = _ray_t(kinds[j], co[j], dx, dy, dd)
                     if t < best:
                         best = t
                         best_j = j
                 if best_j >= 0:
                     nx, ny, nz = prim_normal(kinds[best_j], params_cam[best_j], best * dx, best * dy, best)
                     depth[v, u] = best
-                    cos_inc[v, u] = abs(nx * dx + ny * dy + nz) / math.sqrt(dx * dx + dy * dy + 1.0)
+                    cos_inc[v, u] = abs(nx * dx + ny * dy + nz) / math.sqrt(dd)
     return depth, cos_inc
 
 
-@njit(cache=True, inline="always")
-def _hash_uniform(key, i, stream):
-    """Uniform in (0, 1) from a splitmix64 hash of (key, pixel index, stream)."""
-    x = np.uint64(key) ^ (np.uint64(i) * np.uint64(0x9E3779B97F4A7C15)) ^ (np.uint64(stream) * np.uint64(0xD1B54A32D192ED03))
-    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    x = x ^ (x >> np.uint64(31))
-    return (np.float64(x >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
-
-
 @njit(cache=True, parallel=True)
-def _sensor(depth, cos_inc, key, depth_min_m, depth_max_m, sigma_base_m, sigma_quad_per_m, fb_px_m, disparity_step_px, cos_grazing_start, cos_grazing_max, dropout_prob):
-    """Exact depth [H,W] -> uint16 mm with the sensor model (see the module docstring)."""
+def _sensor(depth, cos_inc, normal, uniform, depth_min_m, depth_max_m, sigma_base_m, sigma_quad_per_m, fb_px_m, disparity_step_px, cos_grazing_start, cos_grazing_max, dropout_prob):
+    """Exact depth [H,W] -> uint16 mm with the sensor model (see the module docstring), given
+    standard normal and uniform [0,1) draws [H,W] per pixel."""
     H, W = depth.shape
     out = np.zeros((H, W), dtype=np.uint16)
     for v in prange(H):
@@ -173,32 +276,23 @@ def _sensor(depth, cos_inc, key, depth_min_m, depth_max_m, sigma_base_m, sigma_q
             z = np.float64(depth[v, u])
             if z <= 0.0:
                 continue
-            i = v * W + u
             c = np.float64(cos_inc[v, u])
             if c < cos_grazing_max:
                 continue
+            p_keep = 1.0 - dropout_prob
             if c < cos_grazing_start:
-                p_drop = (cos_grazing_start - c) / (cos_grazing_start - cos_grazing_max)
-                if _hash_uniform(key, i, 0) < p_drop:
-                    continue
-            if dropout_prob > 0.0 and _hash_uniform(key, i, 1) < dropout_prob:
+                p_keep *= (c - cos_grazing_max) / (cos_grazing_start - cos_grazing_max)
+            if uniform[v, u] >= p_keep:
                 continue
-            u1 = _hash_uniform(key, i, 2)
-            u2 = _hash_uniform(key, i, 3)
-            g = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
-            z = z + g * (sigma_base_m + sigma_quad_per_m * z * z)
+            z = z + normal[v, u] * (sigma_base_m + sigma_quad_per_m * z * z)
             if disparity_step_px > 0.0 and z > 0.0:
-                disp = fb_px_m / z
-                disp = math.floor(disp / disparity_step_px + 0.5) * disparity_step_px
+                disp = math.floor(fb_px_m / z / disparity_step_px + 0.5) * disparity_step_px
                 if disp <= 0.0:
                     continue
                 z = fb_px_m / disp
             if z < depth_min_m or z > depth_max_m:
                 continue
-            mm = math.floor(z * 1000.0 + 0.5)
-            if mm < 1.0 or mm > 65535.0:
-                continue
-            out[v, u] = np.uint16(mm)
+            out[v, u] = np.uint16(math.floor(z * 1000.0 + 0.5))
     return out
 
 
@@ -270,11 +364,14 @@ class DepthCamera:
         """Sensor depth [H,W] uint16 in mm (0 = no return). rng: noise source (default: the
         camera's own stream, so a camera built with the same seed repeats the same frames)."""
         depth, cos_inc = self._cast(scene, T_world_cam)
-        key = int((rng if rng is not None else self._rng).integers(0, 2**63 - 1))
+        rng = rng if rng is not None else self._rng
+        normal = rng.standard_normal(depth.shape, dtype=np.float32)
+        uniform = rng.random(depth.shape, dtype=np.float32)
         return _sensor(
             depth,
             cos_inc,
-            key,
+            normal,
+            uniform,
             self.depth_min_m,
             self.depth_max_m,
             self.sigma_base_m,

@@ -29,7 +29,7 @@ SLAB_THICKNESS_M = 0.1
 class ThinStructure:
     """A thin part a drone must not miss: the segment a -> b [3] (world) of one primitive."""
 
-    kind: str  # "pole", "cable", "leg", "lamp_pole", "lamp_cable", "table_edge"
+    kind: str  # "pole", "cable", "leg", "stem", "lamp_pole", "lamp_cable", "table_edge"
     primitive: int
     a: np.ndarray
     b: np.ndarray
@@ -293,6 +293,13 @@ def _sofa(b: _Builder, rng, c, yaw):
     return np.array([L / 2, D / 2])
 
 
+def _cabinet(b: _Builder, rng, c, yaw):
+    """A closed sideboard or chest of drawers against a wall."""
+    W, D, H = rng.uniform(0.6, 1.2), rng.uniform(0.35, 0.5), rng.uniform(0.45, 1.1)
+    _box_local(b, c, yaw, (0, 0, H / 2), (W / 2, D / 2, H / 2), "cabinet")
+    return np.array([W / 2, D / 2])
+
+
 def _bed(b: _Builder, rng, c, yaw):
     """Bed; local -y end is the headboard (against the wall)."""
     W, L = rng.choice([0.9, 1.4, 1.6]), rng.uniform(1.95, 2.1)
@@ -325,7 +332,7 @@ def _plant(b: _Builder, rng, c):
     stem, leaf_r = rng.uniform(0.1, 0.4), rng.uniform(0.2, 0.35)
     p = np.array([c[0], c[1], 0.0])
     b.add(prim.cylinder(p, p + [0, 0, pot_h], pot_r), "plant_pot")
-    b.add_thin(prim.cylinder(p + [0, 0, pot_h], p + [0, 0, pot_h + stem], 0.01), "plant_stem", "pole")
+    b.add_thin(prim.cylinder(p + [0, 0, pot_h], p + [0, 0, pot_h + stem], 0.01), "plant_stem", "stem")
     b.add(prim.sphere(p + [0, 0, pot_h + stem + leaf_r], leaf_r), "plant_leaves")
     r = max(pot_r, leaf_r)
     return np.array([r, r])
@@ -419,8 +426,9 @@ def _furnish(b: _Builder, rng, lo, hi, H, has_ceiling, style: str):
     area = float(np.prod(hi - lo))
     if style == "bedroom":
         _try_place(b, placer, rng, lambda r, c, y: _bed(b, r, c, y), np.array([0.8, 1.05]), wall=True)
-    elif style == "living":
+    if style == "living" or (style == "room" and rng.random() < 0.7):
         _try_place(b, placer, rng, lambda r, c, y: _sofa(b, r, c, y), np.array([1.1, 0.48]), wall=True)
+    _try_place(b, placer, rng, lambda r, c, y: _cabinet(b, r, c, y), np.array([0.6, 0.25]), wall=True)
     n_shelves = 1 + int(area > 15)
     for _ in range(n_shelves):
         _try_place(b, placer, rng, lambda r, c, y: _shelf(b, r, c, y, H), np.array([0.6, 0.2]), wall=True)
@@ -463,7 +471,7 @@ def _thin_structures(b: _Builder, placer: _Placer, rng, lo, hi, H, has_ceiling):
         p = np.array([c[0], c[1], 0.0])
         if not placer.fits(c, np.array([0.05, 0.05]), 0.0, margin=0.3):
             continue
-        if b.clearance(_axis_points(p + [0, 0, 0.05], p + [0, 0, top - 0.05], step_m=0.05)).min() < pole_r + 0.05:
+        if b.clearance(_axis_points(p + [0, 0, 0.15], p + [0, 0, top - 0.15], step_m=0.05)).min() < pole_r + 0.1:
             continue
         # cable to the nearest wall, perpendicular to it (flush with the wall face), 1 mm off the pole
         d = np.array([c[0] - lo[0], hi[0] - c[0], c[1] - lo[1], hi[1] - c[1]])
@@ -491,7 +499,7 @@ def _thin_structures(b: _Builder, placer: _Placer, rng, lo, hi, H, has_ceiling):
         top_pt = center + [0, 0, shade_r]
         if b.clearance(center[None])[0] < shade_r + 0.1:
             continue
-        if b.clearance(_axis_points(top_pt, np.array([c[0], c[1], H]), skip_end_m=0.05)).min() < cable_r + 0.05:
+        if b.clearance(_axis_points(top_pt, np.array([c[0], c[1], H]), skip_end_m=0.15)).min() < cable_r + 0.1:
             continue
         b.add(prim.sphere(center, shade_r), "hanging_lamp")
         b.add_thin(prim.cylinder(top_pt, np.array([c[0], c[1], H]), cable_r), "lamp_cable", "lamp_cable")

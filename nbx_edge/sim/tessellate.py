@@ -44,7 +44,7 @@ def _box_mesh(p, max_edge_m: float):
 
 
 def _n_around(radius: float, max_chord_m: float) -> int:
-    return int(min(64, max(12, math.ceil(2 * math.pi * radius / max_chord_m))))
+    return int(min(256, max(12, math.ceil(2 * math.pi * radius / max_chord_m))))
 
 
 def _tube(a, R, radius, length, n_around, n_along):
