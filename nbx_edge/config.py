@@ -24,6 +24,12 @@ import numpy as np
 from nbx_edge import frames
 
 PRECISIONS = ("int8", "fp32")
+# T_net_map for the Redwood apartment frames (their world frame -> y-up network frame): the golden
+# alignment A = T_y(2.7) R_z(0) R_y(-32.6 deg) R_x(-35 deg) diag(1,-1,-1,1), applied as A @ T_world_cam.
+REDWOOD_T_NET_WORLD = [[0.842452397, -0.309026227, 0.44133519, 0.0],
+                       [0.0, -0.819152044, -0.573576436, 2.7],
+                       [0.538770785, 0.483210844, -0.690096603, 0.0],
+                       [0.0, 0.0, 0.0, 1.0]]
 
 
 class ConfigError(ValueError):
