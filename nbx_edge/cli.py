@@ -128,3 +128,41 @@ def demo(
     except (ValueError, OSError, RuntimeError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1)
+
+
+@app.command("eval")
+def eval_cmd(
+    out: str = typer.Option(..., "--out", help="output folder: results.json, table.md, plots, cache/"),
+    data: str = typer.Option(None, "--data", help="Redwood-style folder (aligned with the Redwood matrix A)"),
+    sim: int = typer.Option(None, "--sim", help="seed of a simulated apartment + flight (exact ground truth)"),
+    frames: int = typer.Option(None, "--frames", help="first N frames (default: all for --data, 300 for --sim)"),
+    noise: str = typer.Option(None, "--noise", help="sigma_T values in m, comma-separated (default 0,0.025,0.05,0.075)"),
+    methods: str = typer.Option("nbx,tsdf2,tsdf4", "--methods", help="comma-separated: nbx, nbx05, tsdf2, tsdf4"),
+    models: str = typer.Option(None, "--models", help="exported model folder for nbx (default: bundled)"),
+    quick: bool = typer.Option(False, "--quick", help="CI-sized: 100 frames, sigma_T 0 and 0.075 (unless given)"),
+    yaw_noise: float = typer.Option(0.0, "--yaw-noise-deg", help="extra yaw noise sigma (deg), all sigma_T"),
+    input_fraction: float = typer.Option(0.05, "--input-fraction", help="nbx input sampling (paper Table 3)"),
+    decode_every_frame: bool = typer.Option(False, "--decode-every-frame", help="nbx decodes every frame (onboard)"),
+    precision: str = typer.Option("int8", "--precision", help="nbx model precision: int8 | fp32"),
+    samples: int = typer.Option(500_000, "--samples", help="surface samples per mesh"),
+    segments: int = typer.Option(2000, "--segments", help="planner segments per radius"),
+    reference_voxel: float = typer.Option(0.01, "--reference-voxel", help="Redwood reference TSDF voxel (m)"),
+    seed: int = typer.Option(0, "--seed", help="noise / sampling seed"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress output"),
+):
+    """The paper's pose-noise experiment: nbx-edge vs TSDF, reconstruction metrics + planner safety."""
+    from nbx_edge.eval.harness import PAPER_NOISE, QUICK_FRAMES, QUICK_NOISE, EvalConfig, run_eval
+
+    try:
+        noise_m = tuple(float(s) for s in noise.split(",")) if noise else (QUICK_NOISE if quick else PAPER_NOISE)
+        config = EvalConfig(
+            out_dir=out, data_dir=data, sim_seed=sim, n_frames=frames if frames is not None else (QUICK_FRAMES if quick else None),
+            noise_m=noise_m, yaw_noise_deg=yaw_noise, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+            noise_seed=seed, n_samples=samples, n_segments=segments, reference_voxel_m=reference_voxel,
+            progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
+                                                "model_precision": precision, "decode_every_frame": decode_every_frame})
+        run_eval(config)
+    except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    typer.echo(f"wrote {out}/results.json, {out}/table.md, {out}/recall_vs_sigma.png, {out}/safety_vs_sigma.png")

@@ -13,16 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nbx_edge.config import REDWOOD_T_NET_WORLD
 from nbx_edge.frames import network_from_map
 from nbx_edge.intrinsics import Intrinsics
 
-# Redwood apartment alignment (define_align_matrix: deg_x -35, deg_y -32.6, shift 2.7, flip).
-REDWOOD_ALIGN = np.array([
-    [0.842452397, -0.309026227, 0.44133519, 0.0],
-    [0.0, -0.819152044, -0.573576436, 2.7],
-    [0.538770785, 0.483210844, -0.690096603, 0.0],
-    [0.0, 0.0, 0.0, 1.0],
-])
+# Redwood apartment alignment A (golden README; the runtime's constant).
+REDWOOD_ALIGN = np.array(REDWOOD_T_NET_WORLD, dtype=np.float64)
 
 
 @dataclass
