@@ -1,0 +1,163 @@
+"""tools/train: crops, shards from the real simulator, both training stages end to end (tiny sizes)."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from tools.export import nets_torch as nets  # noqa: E402
+from tools.train import common, crops as C  # noqa: E402
+from tools.train import train_backbone as tb  # noqa: E402
+from tools.train import train_fusion as tf  # noqa: E402
+from tools.train.data import CropSet, _dihedral  # noqa: E402
+from tools.train.make_data import get_data_config, make_shard  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "tools" / "train" / "configs"
+TINY_CROPS = {"max_points": 256, "n_uniform": 64, "n_surface": 64, "min_points": 16}
+
+
+def _tiny(stage: str, root: Path) -> dict:
+    cfg = common.load_config(CONFIGS / f"{stage}.yaml")
+    cfg["data"]["root"] = str(root / "data")
+    cfg["data"]["crops"].update(TINY_CROPS)
+    for split in cfg["data"]["splits"].values():
+        split.update(windows_per_shard=1, max_crops_per_window=3, flight_s=3.0, window_scans=3, max_scans=2)
+    cfg["out_dir"] = str(root / stage)
+    cfg["threads"] = 2
+    cfg["train"].update(batch_size=2, val_every=2, ckpt_every=2, log_every=1, refresh_every=2,
+                        val_max_crops=2, val_batch_size=2, warmup_steps=0, reserve_s=0)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """Tiny backbone + fusion shards rendered from the simulator."""
+    root = tmp_path_factory.mktemp("train")
+    cfgs = {s: _tiny(s, root) for s in ("backbone", "fusion")}
+    for stage, splits in (("backbone", ("train", "val")), ("fusion", ("fusion_train", "fusion_val"))):
+        data = get_data_config(cfgs[stage])
+        for split in splits:
+            for i in range(2 if split == "train" else 1):
+                make_shard(data, split, i)
+    return root, cfgs
+
+
+def test_shipped_configs_parse():
+    for stage in ("backbone", "fusion"):
+        cfg = common.load_config(CONFIGS / f"{stage}.yaml")
+        data = get_data_config(cfg)
+        assert data.crops.n_queries == 2048 and data.splits
+        assert {cfg["train"]["train_split"], cfg["train"]["val_split"]} <= set(data.splits)
+
+
+def test_voxel_members_match_brute_force():
+    cfg = C.CropConfig()
+    p = np.random.default_rng(0).uniform(-2.5, 2.5, (3000, 3))
+    voxels, members = C.voxel_members(p, cfg)
+    lo, hi = C.crop_bounds(voxels, cfg)
+    for v in range(len(voxels)):
+        inside = np.nonzero(np.all((p >= lo[v]) & (p < hi[v]), axis=1))[0]
+        assert np.array_equal(np.sort(members[v]), inside)
+    assert 1 < sum(map(len, members)) / len(p) <= 8
+
+
+def test_queries_in_query_volume_and_near_surface():
+    cfg = C.CropConfig()
+    rng = np.random.default_rng(1)
+    surf = np.column_stack([rng.uniform(2, 3, 500), np.full(500, -0.5), rng.uniform(0, 1, 500)])
+    q = C.sample_queries(surf, (2, -1, 0), cfg, rng)
+    assert q.shape == (cfg.n_queries, 3) and q.dtype == np.float32
+    assert np.all(q >= [2, -1, 0]) and np.all(q < [3, 0, 1])
+    assert np.median(np.abs(q[cfg.n_uniform:, 1] + 0.5)) < 0.04 < np.median(np.abs(q[:cfg.n_uniform, 1] + 0.5))
+
+
+def test_dihedral_maps_crop_and_lattice_onto_itself():
+    voxel = np.array([3, -2, 5])
+    rng = np.random.default_rng(2)
+    lattice = (np.round(rng.uniform(0, 1, (100, 3)) / 0.02) * 0.02 + voxel).astype(np.float32)
+    for k in range(8):
+        p, q = _dihedral(lattice, lattice, voxel, 1.0, k)
+        assert np.all(p >= voxel - 1e-5) and np.all(p <= voxel + 1 + 1e-5)
+        r = np.remainder(p.astype(np.float64) + 0.01, 0.02) - 0.01   # distance to the 2 cm lattice
+        assert np.abs(r).max() < 1e-5
+        # a rigid map: pairwise distances are kept
+        assert np.allclose(np.linalg.norm(p[1:] - p[0], axis=1), np.linalg.norm(lattice[1:] - lattice[0], axis=1), atol=1e-5)
+
+
+def test_shards_from_the_simulator(tiny):
+    root, cfgs = tiny
+    data = get_data_config(cfgs["backbone"])
+    ds = CropSet(data.split_dir("train"), data.crops)
+    assert len(ds) >= 2
+    for i in range(len(ds)):
+        cr = ds.crop(i)
+        lo, hi = C.crop_bounds(cr["voxel"][None], data.crops)
+        assert np.all(cr["points"] >= lo) and np.all(cr["points"] < hi)
+        assert 16 < len(cr["points"]) <= 256
+        assert np.all(cr["queries"] >= lo + 0.1 - 1e-6) and np.all(cr["queries"] < hi - 0.1 + 1e-6)
+    occ = np.concatenate([ds.crop(i)["occ"] for i in range(len(ds))])
+    assert 0.0 < occ.mean() < 1.0   # scenes have solid and free space near observed surfaces
+    b = ds.batch(range(len(ds)), np.random.default_rng(0))
+    assert b["points"].shape[0] == b["crop_index"].shape[0] and b["queries"].shape[1] == 128
+    fus = CropSet(get_data_config(cfgs["fusion"]).split_dir("fusion_train"), data.crops)
+    assert len(fus) and all(0 <= ds_scan.max() < 8 for ds_scan in (fus.crop(i)["scan"] for i in range(len(fus))))
+
+
+def test_backbone_loss_decreases_on_a_fixed_batch(tiny):
+    root, cfgs = tiny
+    data = get_data_config(cfgs["backbone"])
+    batch = CropSet(data.split_dir("train"), data.crops).batch([0])
+    rt = common.Runtime(torch.device("cpu"), amp_dtype=None)
+    model = tb.get_backbone(0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = [tb.train_step(model, opt, batch, rt, grad_clip=1.0) for _ in range(8)]
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_backbone_train_resume_and_official_loader(tiny):
+    root, cfgs = tiny
+    cfg = cfgs["backbone"]
+    s1 = tb.train(copy.deepcopy(cfg), max_steps=2, progress=False)
+    out = Path(cfg["out_dir"])
+    assert s1["step"] == 2 and (out / "last.pt").is_file() and (out / "best.pt").is_file()
+    s2 = tb.train(copy.deepcopy(cfg), resume=True, max_steps=3, progress=False)
+    assert s2["step"] == 3 and s2["sessions"] == 2 and s2["crops_seen"] == 6
+    rows = common.CsvLog(out / "train.csv", []).read()
+    assert [int(r["step"]) for r in rows] == [1, 2, 3]
+    assert (out / "val.csv").is_file() and (out / "curves.png").stat().st_size > 1000
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    assert ckpt["it"] == 3 and "optimizer" in ckpt and ckpt["train_state"]["step"] == 3
+    golden = Path(__file__).resolve().parents[2] / "shared" / "golden" / "backbone_random.pt"
+    if golden.is_file():   # same key set as the official layout
+        assert set(ckpt["model"]) == set(torch.load(golden, map_location="cpu", weights_only=False)["model"])
+    enc, dec = nets.load_backbone(out / "last.pt")
+    assert sum(p.numel() for p in enc.parameters()) + sum(p.numel() for p in dec.parameters()) == 935_585
+    with pytest.raises(FileNotFoundError):
+        tb.train(copy.deepcopy(cfg), resume=True, resume_from=str(root / "nope.pt"), max_steps=4, progress=False)
+
+
+def test_fusion_identity_init_and_training(tiny):
+    root, cfgs = tiny
+    f = tf.identity_fusion()
+    z = torch.rand(2, 128, 6, 6, 6)
+    assert torch.allclose(f(z), z, atol=1e-6)
+    cfg = cfgs["fusion"]
+    cfg["backbone_checkpoints"] = [str(Path(cfgs["backbone"]["out_dir"]) / "last.pt"), str(root / "bb.pt")]
+    if not Path(cfg["backbone_checkpoints"][0]).is_file():
+        tb.train(copy.deepcopy(cfgs["backbone"]), max_steps=1, progress=False)
+    state = tf.train(copy.deepcopy(cfg), max_steps=2, progress=False)
+    out = Path(cfg["out_dir"])
+    assert state["step"] == 2
+    rows = common.CsvLog(out / "val.csv", []).read()
+    assert int(rows[0]["step"]) == 0
+    # step 0 is plain averaging: the identity fusion reproduces the mean's losses
+    assert float(rows[0]["l_rec"]) == pytest.approx(float(rows[0]["l_rec_mean"]), rel=0.05, abs=1e-3)
+    fusion = nets.load_fusion(out / "last.pt")
+    assert isinstance(fusion, nets.FusionNet)
+    s2 = tf.train(copy.deepcopy(cfg), resume=True, max_steps=3, progress=False)
+    assert s2["step"] == 3
