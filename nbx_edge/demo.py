@@ -85,6 +85,18 @@ def check_is_free(edge, scene, flight, intrinsics, rng) -> dict:
     }
 
 
+def pose_errors(poses_used, flight) -> dict:
+    """Largest error of the camera poses the run path built (MAVLink pose, interpolated at the
+    frame stamp, times the mount) against the simulator's true camera poses."""
+    dt, dr = [0.0], [0.0]
+    for seq, _, T in poses_used:
+        T_true = T_NED_ENU @ flight.T_world_cam[seq]
+        dt.append(float(np.linalg.norm(T[:3, 3] - T_true[:3, 3])))
+        c = (np.trace(T[:3, :3].T @ T_true[:3, :3]) - 1) / 2
+        dr.append(float(np.degrees(np.arccos(np.clip(c, -1, 1)))))
+    return {"frames": len(poses_used), "max_translation_m": max(dt), "max_rotation_deg": max(dr)}
+
+
 def topdown_png(path, edge, scene, flight, height_m: float) -> None:
     """Occupancy slice at height_m (world z) with the ground-truth solids and the flight path."""
     import matplotlib
@@ -146,6 +158,8 @@ def _table(summary: dict) -> None:
         ("false_free (unsafe)", str(f["false_free"])),
         ("false_blocked", str(f["false_blocked"])),
         ("blocked by unknown", str(f["blocked_by_unknown"])),
+        ("camera pose error vs truth (max)", f"{1e3 * summary['camera_pose_error']['max_translation_m']:.2f} mm, "
+                                             f"{summary['camera_pose_error']['max_rotation_deg']:.3f} deg"),
         ("wall time", f"{summary['wall_s']:.1f} s"),
     ]
     for k, v in rows:
@@ -162,7 +176,7 @@ def _precision(models: str | None) -> str:
 
 
 def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None, style: str = "px4",
-             seed: int = 0, status: bool = True, time_limit_s: float = 100.0) -> dict:
+             seed: int = 0, status: bool = True, time_limit_s: float = 90.0) -> dict:
     """Run the demo; returns the summary (also written to DIR/summary.json)."""
     if frames < 2:
         raise ValueError(f"--frames must be at least 2, got {frames}")
@@ -254,6 +268,7 @@ def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None,
         "timesync_answered": ap.get("timesync_answered", 0),
         "last_obstacle_distance": ap.get("last_obstacle_distance"),
     }
+    pose_err = pose_errors(runner.poses_used, flight)
     rng = np.random.default_rng(seed)
     is_free = check_is_free(edge, scene, flight, intrinsics, rng)
     mesh_info = edge.export_mesh(out_dir / "mesh.ply")
@@ -269,6 +284,7 @@ def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None,
         "false_free": is_free["false_free"],
         "false_blocked": is_free["false_blocked"],
         "is_free": is_free,
+        "camera_pose_error": pose_err,
         "run": run_summary,
         "autopilot": ap_summary,
         "mesh": mesh_info if isinstance(mesh_info, dict) else None,

@@ -173,6 +173,7 @@ class Runner:
         self.frames_integrated = 0
         self.integrate_s: list[float] = []
         self.frame_age_s: list[float] = []
+        self.poses_used: list[tuple[int, float, np.ndarray]] = []  # (sequence, stamp_s, T_map_cam)
         self._recent: deque[float] = deque(maxlen=20)
         self._errors_logged: set[str] = set()
         self.edge = None
@@ -259,6 +260,7 @@ class Runner:
         self.integrate_s.append(dt)
         self.frame_age_s.append(time.monotonic() - frame.stamp_s)
         self.frames_integrated += 1
+        self.poses_used.append((frame.sequence, frame.stamp_s, T_map_cam))
         self._recent.append(time.monotonic())
         if self.viz is not None:
             self.viz.log_frame(self.frames_integrated, frame, T_map_cam, intr, self.edge)

@@ -30,6 +30,9 @@ def test_demo_end_to_end(tmp_path, random_models_dir):
     assert f["segments"] == 400 and 0 < f["ground_truth_free"] < 400
     assert f["false_free"] + f["correct_free"] == f["answered_free"]
     assert isinstance(s["false_free"], int) and isinstance(s["false_blocked"], int)
+    # The run path's camera poses (ODOMETRY -> TIMESYNC -> interpolation -> mount) match the truth.
+    assert s["camera_pose_error"]["frames"] == s["frames"]
+    assert s["camera_pose_error"]["max_translation_m"] < 0.005 and s["camera_pose_error"]["max_rotation_deg"] < 0.2
     ap = s["autopilot"]
     assert ap["all_mavlink2"] and ap["heartbeat_seen"]["component"] == 196
     assert ap["obstacle_distance"] > 0 and ap["message_interval_requests"] >= 1
