@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nbx_edge import boundary
 from nbx_edge import geometry as geo
 from nbx_edge import queries as qry
 from nbx_edge.config import EdgeConfig
@@ -62,7 +63,7 @@ class Edge:
         self._origin = np.asarray(self.config.lattice_origin_net_m, np.float64)
         self._spacing = self.config.query_spacing_m
         self._n = self.config.queries_per_axis
-        self.map = NeuralMap(self._n)
+        self.map = NeuralMap(self._n, band_nodes=boundary.band_nodes(self.config))
         self._query_lock = threading.Lock()
         self._write_lock = threading.RLock()
         self._frames = 0
@@ -168,30 +169,46 @@ class Edge:
     def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None) -> int:
         """Fusion + decoder on dirty voxels (into new buffers), then one publish under the lock."""
         cfg = self.config
-        dirty = self.map.dirty_dense(limit)
-        out_q, out_bm, out_vm = [], [], []
+        m = self.map
+        e = m.band_nodes
+        dirty = m.dirty_dense(limit)
+        out_q = []
         for c in range(0, dirty.shape[0], DECODE_CHUNK):
             d = dirty[c:c + DECODE_CHUNK]
             t0 = time.perf_counter()
-            fused = self.nets.fuse(self.map.latent_mean(d))
+            fused = self.nets.fuse(m.latent_mean(d))
             self._tick("fuse", t0)
             t0 = time.perf_counter()
-            qlo, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(self.map.dense_keys[d]), self._origin,
+            qlo, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(m.dense_keys[d]), self._origin,
                                                 cfg.voxel_size_m, cfg.input_size_m)
-            logits = self.nets.decode_grid(fused, ilo, ihi, qlo, size=cfg.voxel_size_m, n=self._n)
-            q = quantize_logits(logits)
-            bm, vm = block_summary(q, self.map.nb)
-            out_q.append(q)
-            out_bm.append(bm)
-            out_vm.append(vm)
+            if e < 0:
+                out_q.append(quantize_logits(self.nets.decode_grid(fused, ilo, ihi, qlo, size=cfg.voxel_size_m,
+                                                                   n=self._n)))
+            else:  # query volume: the node grid extended by e below and e + 1 above
+                n_ext = self._n + 2 * e + 1
+                raw = self.nets.decode_grid(fused, ilo, ihi, qlo - np.float32(e * self._spacing),
+                                            size=n_ext * self._spacing, n=n_ext)
+                m.raw_ext[d] = quantize_logits(raw)  # writer-side state; queries never read it
+                m.has_raw[d] = True
             self._tick("decode", t0)
+        t0 = time.perf_counter()
+        if e < 0:
+            grids_idx = dirty
+            grids = np.concatenate(out_q) if out_q else None
+        else:
+            grids_idx = boundary.neighbours_to_reblend(geo.unpack_keys(m.dense_keys[dirty]), m.table_keys,
+                                                       m.table_slots, m.dense, m.has_raw)
+            t_over_2m = self._spacing / (cfg.query_size_m - cfg.voxel_size_m)
+            grids = boundary.blend(geo.unpack_keys(m.dense_keys[grids_idx]), m.table_keys, m.table_slots, m.dense,
+                                   m.has_raw, m.raw_ext, self._n, e, t_over_2m)
+        bm, vm = block_summary(grids, m.nb) if grids is not None and len(grids_idx) else (None, None)
+        self._tick("blend_summary", t0)
         t0 = time.perf_counter()
         with self._query_lock:
             if dirty.shape[0]:
-                self.map.publish(hit_slots, observed_slots, dirty, np.concatenate(out_q),
-                                 np.concatenate(out_bm), np.concatenate(out_vm))
+                m.publish(hit_slots, observed_slots, grids_idx, grids, bm, vm, decoded_idx=dirty)
             else:
-                self.map.publish(hit_slots, observed_slots)
+                m.publish(hit_slots, observed_slots)
         self._tick("publish", t0)
         self._voxels_decoded_total += int(dirty.shape[0])
         return int(dirty.shape[0])
@@ -320,14 +337,22 @@ class Edge:
         return {"slot_keys": m.slot_keys[:s].copy(), "qstate": m.qstate[:s].copy(), "hit": m.hit[:s].copy(),
                 "dense": m.dense[:s].copy(), "dense_keys": m.dense_keys[:d].copy(),
                 "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(), "dirty": m.dirty[:d].copy(),
-                "logits": m.logits[:d].copy()}
+                "logits": m.logits[:d].copy(), "raw_ext": m.raw_ext[:d].copy(), "has_raw": m.has_raw[:d].copy()}
 
     def _restore(self, a: dict) -> None:
         from nbx_edge.mapfile import MapFileError
 
         m = self.map
+        missing = sorted({"slot_keys", "qstate", "hit", "dense", "dense_keys", "latent_sum", "count", "dirty",
+                          "logits", "raw_ext", "has_raw"} - set(a))
+        if missing:
+            raise MapFileError(f"map file lacks arrays {missing}")
         s, d = a["slot_keys"].shape[0], a["dense_keys"].shape[0]
-        if a["logits"].shape[1:] != m.logits.shape[1:] or a["latent_sum"].shape[1:] != m.latent_sum.shape[1:]:
+        if any(a[k].shape[0] != s for k in ("qstate", "hit", "dense")) or any(
+                a[k].shape[0] != d for k in ("latent_sum", "count", "dirty", "logits", "raw_ext", "has_raw")):
+            raise MapFileError("map file arrays have inconsistent lengths")
+        if a["logits"].shape[1:] != m.logits.shape[1:] or a["latent_sum"].shape[1:] != m.latent_sum.shape[1:] \
+                or a["raw_ext"].shape[1:] != m.raw_ext.shape[1:]:
             raise MapFileError("map file arrays do not match its config (grid or latent shape)")
         if not (np.all(a["dense"] < d) and np.all(a["dense"] >= -1)):
             raise MapFileError("map file has dense indices out of range")
@@ -346,6 +371,8 @@ class Edge:
             m.count[:d] = a["count"]
             m.dirty[:d] = a["dirty"]
             m.logits[:d] = a["logits"]
+            m.raw_ext[:d] = a["raw_ext"]
+            m.has_raw[:d] = a["has_raw"]
             if d:
                 m.block_max[:d], m.voxel_max[:d] = block_summary(m.logits[:d], m.nb)
 

@@ -142,8 +142,12 @@ def _publish_states(qstate, hit, dense, hit_slots, observed_slots):
 class NeuralMap:
     """Voxel hash map; see the module docstring for layout, tri-state and threading rules."""
 
-    def __init__(self, queries_per_axis: int = 25, capacity: int = 1024, dense_capacity: int = 64):
+    def __init__(self, queries_per_axis: int = 25, capacity: int = 1024, dense_capacity: int = 64,
+                 band_nodes: int = -1):
+        """band_nodes >= 0: keep each voxel's raw decoded grid extended by band_nodes (+1 above) for
+        boundary interpolation (``raw_ext`` [D, n + 2 e + 1]^3 int16, writer side only)."""
         self.n = int(queries_per_axis)
+        self.band_nodes = int(band_nodes)
         self.nb = -(-self.n // BLOCK)
         self.n_slots = 0
         self.n_dense = 0
@@ -159,6 +163,9 @@ class NeuralMap:
         self.logits = np.zeros((dense_capacity, self.n, self.n, self.n), np.int16)
         self.block_max = np.zeros((dense_capacity, self.nb, self.nb, self.nb), np.int16)
         self.voxel_max = np.full(dense_capacity, 32767, np.int16)
+        m = self.n + 2 * self.band_nodes + 1 if self.band_nodes >= 0 else 0
+        self.raw_ext = np.zeros((dense_capacity, m, m, m), np.int16)
+        self.has_raw = np.zeros(dense_capacity, np.bool_)
 
     # --- lookup ---------------------------------------------------------------------------------
     def slots_of(self, keys: np.ndarray) -> np.ndarray:
@@ -195,6 +202,7 @@ class NeuralMap:
             self.count[d] = 0
             self.dirty[d] = False
             self.voxel_max[d] = 32767
+            self.has_raw[d] = False
             self.dense[s] = d
             self.n_dense += 1
         return self.dense[slots].astype(np.int64)
@@ -215,6 +223,8 @@ class NeuralMap:
         self.logits = _resized(self.logits, cap)
         self.block_max = _resized(self.block_max, cap)
         self.voxel_max = _resized(self.voxel_max, cap, fill=32767)
+        self.raw_ext = _resized(self.raw_ext, cap)
+        self.has_raw = _resized(self.has_raw, cap)
 
     # --- writer side ----------------------------------------------------------------------------
     def accumulate(self, dense_idx: np.ndarray, latents: np.ndarray) -> None:
@@ -234,13 +244,16 @@ class NeuralMap:
 
     # --- publication (caller holds the query lock) ----------------------------------------------
     def publish(self, hit_slots=None, observed_slots=None, dense_idx=None, logits_q=None,
-                block_max=None, voxel_max=None) -> None:
-        """Make one frame's effect visible: hits, observed free voxels, decoded grids."""
+                block_max=None, voxel_max=None, decoded_idx=None) -> None:
+        """Make one frame's effect visible: hits, observed free voxels, new grids of dense_idx.
+
+        decoded_idx: the voxels whose decode this is (dirty cleared); default dense_idx.
+        """
         if dense_idx is not None and len(dense_idx):
             self.logits[dense_idx] = logits_q
             self.block_max[dense_idx] = block_max
             self.voxel_max[dense_idx] = voxel_max
-            self.dirty[dense_idx] = False
+            self.dirty[dense_idx if decoded_idx is None else decoded_idx] = False
             slots = self.slots_of(self.dense_keys[dense_idx])
             self.qstate[slots] = VOXEL_DECODED
         empty = np.empty(0, np.int64)

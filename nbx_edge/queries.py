@@ -228,11 +228,10 @@ def ray_ranges(maps, ray_origin, directions, max_range, step, origin, spacing, n
         st[r] = FREE
         for i in range(n_steps + 1):
             dist = min(i * step, max_range)
-            g = np.empty(3, np.int64)
-            for k in range(3):
-                p = ray_origin[k] + dist * directions[r, k]
-                g[k] = np.int64(np.floor((p - origin[k]) / spacing + 0.5))
-            s, lg = node_state(maps, g[0], g[1], g[2], n, thr_q)
+            g0 = np.int64(np.floor((ray_origin[0] + dist * directions[r, 0] - origin[0]) / spacing + 0.5))
+            g1 = np.int64(np.floor((ray_origin[1] + dist * directions[r, 1] - origin[1]) / spacing + 0.5))
+            g2 = np.int64(np.floor((ray_origin[2] + dist * directions[r, 2] - origin[2]) / spacing + 0.5))
+            s, lg = node_state(maps, g0, g1, g2, n, thr_q)
             if s != FREE:
                 rng[r] = dist
                 st[r] = s

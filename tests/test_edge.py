@@ -191,9 +191,10 @@ def test_export_mesh(edge, tmp_path):
 
 
 def test_other_paper_settings(nets, sim):
-    """0.5 m voxels with 0.7 m input volumes and 16^3 queries, without retraining."""
+    """0.5 m voxels with 0.7 m input volumes, 16^3 queries and boundary interpolation, no retraining."""
     _, intr, frames = sim
-    e = _edge(nets, frames, intr, n=1, voxel_size_m=0.5, input_size_m=0.7, queries_per_axis=16)
+    e = _edge(nets, frames, intr, n=1, voxel_size_m=0.5, input_size_m=0.7, queries_per_axis=16,
+              boundary_interpolation=True)
     s = e.stats()
     assert s["voxels_decoded"] > 0 and e.map.logits.shape[1:] == (16, 16, 16)
     # decode_points at grid nodes reproduces the stored grid (arbitrary query density)
@@ -203,13 +204,16 @@ def test_other_paper_settings(nets, sim):
 
     d = 0
     qlo, _, _, _ = G.voxel_bounds(G.unpack_keys(e.map.dense_keys[d:d + 1]), e._origin, 0.5, 0.7)
-    k = np.array([[0, 0, 0], [3, 7, 15], [15, 15, 15], [8, 2, 11]])
+    k = np.array([[2, 2, 2], [3, 7, 14], [13, 13, 13], [8, 2, 11]])  # interior nodes (outside the bands)
     p_net = grid_queries(qlo, 0.5, 16)[0][tuple(k.T)].astype(np.float64)  # the decoder's exact nodes
     p_map = p_net @ e.config.map_from_network[:3, :3].T  # ENU <-> network is an exact permutation
     lg = e.decode_points(p_map)
     stored = e.map.logits[d][tuple(k.T)] / 1024.0
     assert np.all(stored >= lg - 1e-6) and np.allclose(lg, stored, atol=1e-3)
     assert np.isnan(e.decode_points(np.array([[500.0, 0, 0]])))[0]
+    # band nodes are blends: they lie between the own raw value and the neighbours' (probabilities)
+    assert e.map.band_nodes == 1 and e.map.raw_ext.shape[1:] == (19, 19, 19)
+    assert np.array_equal(e.map.logits[:, 2:14, 2:14, 2:14], e.map.raw_ext[:, 3:15, 3:15, 3:15])
 
 
 def test_decode_budget_and_flush(nets, sim):

@@ -1,6 +1,7 @@
 """NeuralMap: hash map from numba, growth, dense latents, tri-state publication rules."""
 
 import numpy as np
+import pytest
 
 from nbx_edge import geometry as G
 from nbx_edge.neural_map import (LOGIT_SCALE, VOXEL_DECODED, VOXEL_FREE, VOXEL_UNKNOWN, NeuralMap,
@@ -72,3 +73,26 @@ def test_logit_quantization_is_conservative():
     assert np.all(x[q < tq] < thr)  # "free" in the quantized domain implies free in float
     bm, vm = block_summary(q[:125].reshape(1, 5, 5, 5), 1)
     assert bm[0, 0, 0, 0] == q[:125].max() == vm[0]
+
+
+def test_boundary_blend_weights():
+    from nbx_edge.boundary import blend
+
+    n, e = 10, 1  # t = 0.1 m, margin 0.15 m -> own weights 0.5 (face node), 0.5 + 0.1/0.3 (next node)
+    m = NeuralMap(n, band_nodes=e)
+    slots = m.allocate(G.pack_keys(np.array([[0, 0, 0], [1, 0, 0]])))
+    d = m.allocate_dense(slots)
+    p0, p1 = 0.2, 0.8
+    m.raw_ext[d[0]] = quantize_logits(np.full((1, 13, 13, 13), np.log(p0 / (1 - p0)), np.float32))[0]
+    m.raw_ext[d[1]] = quantize_logits(np.full((1, 13, 13, 13), np.log(p1 / (1 - p1)), np.float32))[0]
+    m.has_raw[d] = True
+    out = blend(G.unpack_keys(m.dense_keys[d]), m.table_keys, m.table_slots, m.dense, m.has_raw, m.raw_ext,
+                n, e, 0.1 / 0.3)
+    prob = 1 / (1 + np.exp(-out.astype(np.float64) / LOGIT_SCALE))
+    c = 5  # interior along y, z
+    w = 0.5 + 0.1 / 0.3
+    assert prob[0, 5, c, c] == pytest.approx(p0, abs=1e-3)  # interior: own value
+    assert prob[0, 9, c, c] == pytest.approx(w * p0 + (1 - w) * p1, abs=1e-3)  # 0.1 m from the shared face
+    assert prob[1, 0, c, c] == pytest.approx(0.5 * p0 + 0.5 * p1, abs=1e-3)  # on the face
+    assert prob[1, 1, c, c] == pytest.approx(w * p1 + (1 - w) * p0, abs=1e-3)
+    assert prob[0, 0, c, c] == pytest.approx(p0, abs=1e-3)  # no neighbour at x = -1: own value
