@@ -260,6 +260,8 @@ class Runner:
         self.integrate_s.append(dt)
         self.frame_age_s.append(time.monotonic() - frame.stamp_s)
         self.frames_integrated += 1
+        if self.frames_integrated == 1:
+            log.info("first frame integrated (%.0f ms, %s poses)", 1e3 * dt, "MAVLink" if self.link else "dataset")
         self.poses_used.append((frame.sequence, frame.stamp_s, T_map_cam))
         self._recent.append(time.monotonic())
         if self.viz is not None:
