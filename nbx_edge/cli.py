@@ -2,7 +2,8 @@
 
 Commands own their options here and delegate all work to one module each:
 dump-config -> nbx_edge.config, bench -> nbx_edge.bench, run -> nbx_edge.run,
-poses -> nbx_edge.mavlink.poses, demo -> nbx_edge.demo, eval -> nbx_edge.eval.
+poses -> nbx_edge.mavlink.poses, demo -> nbx_edge.demo, eval -> nbx_edge.eval,
+simulate -> nbx_edge.sim.record.
 """
 
 from __future__ import annotations
@@ -128,6 +129,30 @@ def demo(
     except (ValueError, OSError, RuntimeError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1)
+
+
+@app.command()
+def simulate(
+    out: str = typer.Option(..., "--out", help="output folder (Redwood-style: depth PNGs, poses, gt_mesh.ply)"),
+    kind: str = typer.Option("apartment", "--kind", help="scene kind: room | apartment"),
+    seed: int = typer.Option(0, "--seed", help="scene, flight and noise seed"),
+    duration: float = typer.Option(20.0, "--duration", help="flight duration (s)"),
+    speed: float = typer.Option(1.0, "--speed", help="cruise speed (m/s)"),
+    rate: float = typer.Option(30.0, "--rate", help="camera rate (Hz)"),
+    camera: str = typer.Option("primesense", "--camera", help="intrinsics preset: primesense | d435"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+):
+    """Fly a simulated depth camera through a procedural indoor scene; write a Redwood-style folder."""
+    import json
+
+    from nbx_edge.sim.record import record_flight
+
+    try:
+        summary = record_flight(out, kind=kind, seed=seed, duration_s=duration, speed_mps=speed, camera_rate_hz=rate, camera=camera, progress=not quiet)
+    except (ValueError, OSError, RuntimeError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    typer.echo(json.dumps(summary, indent=2))
 
 
 @app.command("eval")

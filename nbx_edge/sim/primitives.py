@@ -84,10 +84,14 @@ def _segment_frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     d = b - a
     n = np.linalg.norm(d)
     z = d / n if n > 0 else np.array([0.0, 0.0, 1.0])
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z], axis=1)
+    # x = helper x z with helper = e_x (or e_y when z is near e_x), then y = z x x
+    if abs(z[0]) < 0.9:
+        x = np.array([0.0, -z[2], z[1]])
+    else:
+        x = np.array([z[2], 0.0, -z[0]])
+    x /= math.sqrt(x @ x)
+    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
+    return np.stack([x, y, z], axis=1)
 
 
 def oriented_bounds(kinds: np.ndarray, params: np.ndarray) -> np.ndarray:
@@ -324,61 +328,87 @@ def _aabb_dist2(box, x, y, z):
     return ex * ex + ey * ey + ez * ez
 
 
+@njit(cache=True, inline="always")
+def _point_sdf(kinds, params, aabbs, x, y, z, skip):
+    """Union SDF at one point, ignoring primitive skip (-1: none). A primitive is skipped when
+    its AABB is farther than the best distance so far (or the point is already inside)."""
+    best = np.inf
+    for j in range(kinds.shape[0]):
+        if j == skip:
+            continue
+        d2 = _aabb_dist2(aabbs[j], x, y, z)
+        if d2 > 0.0 and (best <= 0.0 or d2 >= best * best):
+            continue
+        d = prim_sdf(kinds[j], params[j], x, y, z)
+        if d < best:
+            best = d
+    return best
+
+
+@njit(cache=True, inline="always")
+def _point_inside(kinds, params, aabbs, x, y, z):
+    for j in range(kinds.shape[0]):
+        b = aabbs[j]
+        if x < b[0] or y < b[1] or z < b[2] or x > b[3] or y > b[4] or z > b[5]:
+            continue
+        if prim_inside(kinds[j], params[j], x, y, z):
+            return True
+    return False
+
+
 @njit(cache=True, parallel=True)
-def union_sdf(kinds, params, aabbs, points):
-    """Signed distance [N] of points [N,3] to the union of primitives (exact outside; inside,
-    minus the largest penetration depth into one primitive). Primitives whose AABB is farther
-    than the best distance so far are skipped."""
-    n = points.shape[0]
-    out = np.empty(n)
-    for i in prange(n):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        best = np.inf
-        for j in range(kinds.shape[0]):
-            d2 = _aabb_dist2(aabbs[j], x, y, z)
-            if d2 > 0.0 and (best <= 0.0 or d2 >= best * best):
-                continue
-            d = prim_sdf(kinds[j], params[j], x, y, z)
-            if d < best:
-                best = d
-        out[i] = best
+def _union_sdf_parallel(kinds, params, aabbs, points):
+    out = np.empty(points.shape[0])
+    for i in prange(points.shape[0]):
+        out[i] = _point_sdf(kinds, params, aabbs, points[i, 0], points[i, 1], points[i, 2], -1)
+    return out
+
+
+@njit(cache=True)
+def _union_sdf_serial(kinds, params, aabbs, points):
+    out = np.empty(points.shape[0])
+    for i in range(points.shape[0]):
+        out[i] = _point_sdf(kinds, params, aabbs, points[i, 0], points[i, 1], points[i, 2], -1)
     return out
 
 
 @njit(cache=True, parallel=True)
-def union_inside(kinds, params, aabbs, points):
+def _union_inside_parallel(kinds, params, aabbs, points):
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for i in prange(points.shape[0]):
+        out[i] = _point_inside(kinds, params, aabbs, points[i, 0], points[i, 1], points[i, 2])
+    return out
+
+
+@njit(cache=True)
+def _union_inside_serial(kinds, params, aabbs, points):
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        out[i] = _point_inside(kinds, params, aabbs, points[i, 0], points[i, 1], points[i, 2])
+    return out
+
+
+_PARALLEL_MIN_POINTS = 4096  # below this, threading costs more than it saves
+
+
+def union_sdf(kinds, params, aabbs, points) -> np.ndarray:
+    """Signed distance [N] of points [N,3] to the union of primitives: exact outside; inside,
+    minus the largest penetration depth into one primitive (exact sign, zero set exact)."""
+    f = _union_sdf_parallel if len(points) >= _PARALLEL_MIN_POINTS else _union_sdf_serial
+    return f(kinds, params, aabbs, points)
+
+
+def union_inside(kinds, params, aabbs, points) -> np.ndarray:
     """Strict point-in-solid [N] bool for points [N,3] against the union of primitives."""
-    n = points.shape[0]
-    out = np.zeros(n, dtype=np.bool_)
-    for i in prange(n):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        for j in range(kinds.shape[0]):
-            b = aabbs[j]
-            if x < b[0] or y < b[1] or z < b[2] or x > b[3] or y > b[4] or z > b[5]:
-                continue
-            if prim_inside(kinds[j], params[j], x, y, z):
-                out[i] = True
-                break
-    return out
+    f = _union_inside_parallel if len(points) >= _PARALLEL_MIN_POINTS else _union_inside_serial
+    return f(kinds, params, aabbs, points)
 
 
 @njit(cache=True, parallel=True)
 def union_sdf_excluding(kinds, params, aabbs, points, owner):
     """Like union_sdf, but point i ignores primitive owner[i] (mesh clean-up: is a face of
     one primitive covered by another?)."""
-    n = points.shape[0]
-    out = np.empty(n)
-    for i in prange(n):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        best = np.inf
-        for j in range(kinds.shape[0]):
-            if j == owner[i]:
-                continue
-            d2 = _aabb_dist2(aabbs[j], x, y, z)
-            if d2 > 0.0 and (best <= 0.0 or d2 >= best * best):
-                continue
-            d = prim_sdf(kinds[j], params[j], x, y, z)
-            if d < best:
-                best = d
-        out[i] = best
+    out = np.empty(points.shape[0])
+    for i in prange(points.shape[0]):
+        out[i] = _point_sdf(kinds, params, aabbs, points[i, 0], points[i, 1], points[i, 2], owner[i])
     return out

@@ -365,7 +365,7 @@ def _wall(b: _Builder, axis: int, along: tuple[float, float], across: tuple[floa
 
 
 def _door(rng, lo, hi, width=None):
-    w = width if width is not None else rng.uniform(0.8, 1.0)
+    w = width if width is not None else rng.uniform(0.9, 1.2)
     return (rng.uniform(lo + 0.15 + w / 2, hi - 0.15 - w / 2), w, rng.uniform(2.0, 2.1))
 
 

@@ -177,7 +177,7 @@ def make_flight(
     speed_mps: float = 1.0,
     camera_rate_hz: float = 30.0,
     body_rate_hz: float = 100.0,
-    clearance_m: float = 0.35,
+    clearance_m: float = 0.3,
     height_range_m: tuple[float, float] = (1.0, 2.0),
     yaw_rate_max_dps: float = 45.0,
     yaw_sweep_deg: float = 25.0,
@@ -203,7 +203,7 @@ def make_flight(
     if not 0.0 <= camera_time_offset_s < 1.0 / camera_rate_hz:
         raise ValueError(f"camera_time_offset_s must be in [0, 1/camera_rate_hz), got {camera_time_offset_s}")
     rng = np.random.default_rng(seed)
-    margin_m = 0.15  # roadmap edges keep this much extra so smoothing cannot cut into solids
+    margin_m = 0.1  # roadmap edges keep this much extra so smoothing cannot cut into solids
     step_m, dt = 0.02, 1e-3
     nodes, nbrs = _roadmap(scene, rng, 250, clearance_m + margin_m, height_range_m, 2.5)
     need = speed_mps * duration_s * 1.3 + 2.0
