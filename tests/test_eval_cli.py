@@ -1,0 +1,66 @@
+"""`nbx-edge eval` end to end: --quick on a short simulated flight (random-weight models: the nbx
+geometry is meaningless, this proves the pipeline), a Redwood TSDF run with the cached reference,
+and clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+CLI = "from nbx_edge.cli import app; app()"
+ROW_KEYS = {"method", "sigma_t", "accuracy_m", "completeness_m", "recall", "recall_no_floor", "false_free_rate",
+            "false_blocked_rate", "seconds_per_frame", "safety_by_radius"}
+
+
+def nbx_edge(*args, timeout=600):
+    return subprocess.run([sys.executable, "-c", CLI, "eval", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_quick_on_simulated_flight(tmp_path, random_models_dir):
+    out = tmp_path / "sim"
+    r = nbx_edge("--sim", 0, "--quick", "--frames", 6, "--methods", "tsdf4,nbx", "--models", random_models_dir,
+                 "--samples", 20000, "--segments", 100, "--quiet", "--out", out)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads((out / "results.json").read_text())
+    assert [(x["method"], x["sigma_t"]) for x in rows] == [("tsdf4", 0.0), ("nbx", 0.0), ("tsdf4", 0.075), ("nbx", 0.075)]
+    for x in rows:
+        assert ROW_KEYS <= set(x) and x["frames"] == 6 and x["seconds_per_frame"] > 0
+        assert set(x["safety_by_radius"]) == {"0", "0.2", "0.4"}
+    tsdf0, tsdf75 = rows[0], rows[2]
+    assert tsdf0["accuracy_m"] < 0.02 and tsdf0["recall"] > 0.6          # exact sim GT, clean poses, 6 frames
+    assert tsdf75["recall"] < tsdf0["recall"]                              # pose noise erodes the TSDF
+    assert tsdf0["false_free_rate"] < 0.1
+    table = (out / "table.md").read_text()
+    assert "Left: TSDF (0.04 m). Right: nbx-edge (1 m)." in table and "| 0.075 |" in table
+    for png in ("recall_vs_sigma.png", "safety_vs_sigma.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_redwood_tsdf_and_reference_cache(tmp_path, redwood_dir):
+    out = tmp_path / "redwood"
+    args = ("--data", redwood_dir, "--frames", 8, "--noise", "0,0.05", "--methods", "tsdf4", "--samples", 20000,
+            "--segments", 100, "--quiet", "--out", out)
+    r = nbx_edge(*args)
+    assert r.returncode == 0, r.stderr[-3000:]
+    cached = list((out / "cache").glob("reference_*.npz"))
+    assert len(cached) == 1
+    rows = json.loads((out / "results.json").read_text())
+    assert [x["sigma_t"] for x in rows] == [0.0, 0.05]
+    assert rows[0]["recall"] > 0.9 and rows[1]["recall"] < rows[0]["recall"]
+    mtime = cached[0].stat().st_mtime_ns
+    assert nbx_edge(*args).returncode == 0 and cached[0].stat().st_mtime_ns == mtime  # reused, not rebuilt
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--sim", 0, "--data", "x"), "exactly one of --data"),
+    (("--data", "/nonexistent/redwood"), "not a directory"),
+    (("--sim", 0, "--methods", "voxblox"), "unknown method"),
+    (("--sim", 0, "--noise", "0,-1"), "noise levels"),
+])
+def test_bad_input_is_named(tmp_path, args, message):
+    r = nbx_edge(*args, "--out", tmp_path / "o")
+    assert r.returncode == 2 and message in r.stderr
