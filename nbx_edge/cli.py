@@ -118,6 +118,7 @@ def demo(
     models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
     style: str = typer.Option("px4", "--autopilot", help="simulated autopilot: px4 (ODOMETRY) | ardupilot"),
     seed: int = typer.Option(0, "--seed", help="scene and flight seed"),
+    time_limit: float = typer.Option(90.0, "--time-limit", help="stop mapping after S seconds (frames not yet mapped are left out)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no status line"),
 ):
     """The whole live path with no drone: simulated autopilot (MAVLink 2 over UDP) + depth FIFO."""
@@ -125,7 +126,8 @@ def demo(
 
     _setup_logging("warning")
     try:
-        run_demo(out=out, frames=frames, models=models, style=style, seed=seed, status=not quiet)
+        run_demo(out=out, frames=frames, models=models, style=style, seed=seed, status=not quiet,
+                 time_limit_s=time_limit)
     except (ValueError, OSError, RuntimeError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1)

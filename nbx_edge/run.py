@@ -229,6 +229,8 @@ class Runner:
             from nbx_edge.viz import RerunLogger
 
             self.viz = RerunLogger(opt.rerun, self.cfg.edge.map_frame)
+            if self.service is not None:
+                self.service.observer = self.viz.log_queries
 
     # -- per frame -------------------------------------------------------------------------------
     def _pose(self, frame, now: float):

@@ -201,6 +201,7 @@ class QueryService:
         self.requests = 0
         self.errors = 0
         self.latency_s = 0.0  # of the last request
+        self.observer = None  # optional callback(segments [N,2,3], answers [N]) after is_free queries
         self._server: socketserver.BaseServer | None = None
         self._thread: threading.Thread | None = None
 
@@ -265,10 +266,14 @@ class QueryService:
             seg = self._array(params, "segment", (3,))
             if seg.shape != (2, 3):
                 raise BadRequest(f"segment must have shape [2x3], got {list(seg.shape)}")
-            return bool(self.edge.is_free(seg, **self._options(params)))
+            answer = bool(self.edge.is_free(seg, **self._options(params)))
+            self._observe(seg[None], np.array([answer]))
+            return answer
         if method == "is_free_batch":
             seg = self._array(params, "segments", (2, 3))
-            return np.asarray(self.edge.is_free_batch(seg, **self._options(params)), dtype=bool)
+            answers = np.asarray(self.edge.is_free_batch(seg, **self._options(params)), dtype=bool)
+            self._observe(seg, answers)
+            return answers
         if method == "occupancy":
             pts = self._array(params, "points", (3,))
             if set(params) - {"points"}:
@@ -276,6 +281,13 @@ class QueryService:
             prob, state = self.edge.occupancy(pts)
             return [np.asarray(prob), np.asarray(state)]
         raise KeyError(f"unknown method {method!r} (is_free, is_free_batch, occupancy, stats, ping)")
+
+    def _observe(self, segments, answers) -> None:
+        if self.observer is not None:
+            try:
+                self.observer(segments, answers)
+            except Exception:  # a viewer problem must not fail a planner's query
+                log.exception("query observer failed")
 
     def start(self) -> "QueryService":
         if self.kind == "unix":

@@ -14,7 +14,7 @@ CLI = "from nbx_edge.cli import app; app()"
 def test_demo_end_to_end(tmp_path, random_models_dir):
     out = tmp_path / "demo"
     r = subprocess.run([sys.executable, "-c", CLI, "demo", "--frames", "30", "--out", str(out), "--models",
-                        str(random_models_dir), "--quiet"], capture_output=True, text=True, timeout=240)
+                        str(random_models_dir), "--time-limit", "40", "--quiet"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     assert "false_free" in r.stdout  # the summary table
     for name in ("map.nbx", "mesh.ply", "topdown.png", "summary.json"):
@@ -23,7 +23,7 @@ def test_demo_end_to_end(tmp_path, random_models_dir):
     s = json.loads((out / "summary.json").read_text())
     assert s["frames_rendered"] == 30
     assert 1 <= s["frames"] <= 30 and s["frames"] == s["run"]["frames"]
-    assert s["wall_s"] < 120.0
+    assert s["wall_s"] < 80.0  # 40 s of mapping (a loaded CI machine maps fewer frames) + setup and checks
     assert s["voxels_encoded"] > 0 and s["voxels_allocated"] >= s["voxels_encoded"]
     assert s["frame_rate_hz"] > 0 and s["obstacle_distance_rate_hz"] > 0
     f = s["is_free"]
