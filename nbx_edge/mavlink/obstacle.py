@@ -26,7 +26,7 @@ UINT16_MAX = 65535
 @dataclass
 class ObstacleConfig:
     enabled: bool = True
-    rate_hz: float = 10.0
+    rate_hz: float = 12.0  # PX4 wants >= 10 Hz (data older than 0.5 s is dropped); margin for jitter
     sectors: int = 72
     increment_deg: float = 5.0
     angle_offset_deg: float = 0.0
