@@ -116,9 +116,10 @@ def run_eval(config: EvalConfig) -> list[dict]:
             pred_points, _ = sample_surface(V, F, config.n_samples, seed=config.noise_seed + 1)
             row = {"method": name, "label": LABELS[name], "sigma_t": float(sigma), "yaw_deg": config.yaw_noise_deg,
                    **surface_metrics((V, F), pred_points, gt.mesh, gt.points, gt.is_floor)}
-            safety = safety_rates({r: method.is_free_batch(s, r) for r, s in segments.items()}, clearance)
-            optimistic = safety_rates({r: method.is_free_batch(s, r, unknown_is_free=True)
-                                       for r, s in segments.items()}, clearance)
+            safety, optimistic = (safety_rates({r: method.is_free_batch(s, r, unknown_is_free=u)
+                                                for r, s in segments.items()}, clearance)
+                                  if method.is_free_batch(segments[next(iter(segments))][:1], 0.0) is not None
+                                  else _NO_SAFETY for u in (False, True))
             row.update(false_free_rate=safety["false_free_rate"], false_blocked_rate=safety["false_blocked_rate"],
                        false_free_rate_unknown_free=optimistic["false_free_rate"],
                        false_blocked_rate_unknown_free=optimistic["false_blocked_rate"],
@@ -130,6 +131,9 @@ def run_eval(config: EvalConfig) -> list[dict]:
             log(_summary(row))
     report.write_report(out, meta, rows)
     return rows
+
+
+_NO_SAFETY = {"false_free_rate": None, "false_blocked_rate": None, "by_radius": {}}
 
 
 def _summary(row: dict) -> str:

@@ -11,6 +11,11 @@
   same 4 cm node spacing) with the same models, no retraining (Table 1 top block). Without the
   paper's boundary interpolation: the runtime does not implement `boundary_interpolation` yet.
 - tsdf2 / tsdf4: Open3D TSDF at 2 cm / 4 cm on full point clouds (nbx_edge.eval.tsdf).
+- static: the paper's "static fusion" baseline (its Table 2, ConvONet-style): the same 5% samples
+  of every frame are accumulated with their (noisy) poses and each voxel's accumulated points are
+  encoded once at the end and decoded directly (no fusion net; every voxel with points is
+  encoded). The accumulated cloud is capped at `static_max_points` (random subset) to bound
+  encoder memory. It has no free-space carving, so it answers no planner queries (rates n/a).
 """
 
 from __future__ import annotations
@@ -23,8 +28,8 @@ import numpy as np
 
 from nbx_edge.eval.sequences import EvalSequence
 
-METHODS = ("nbx", "nbx05", "tsdf2", "tsdf4")
-LABELS = {"nbx": "nbx-edge (1 m)", "nbx05": "nbx-edge (0.5 m)", "tsdf2": "TSDF (0.02 m)", "tsdf4": "TSDF (0.04 m)"}
+METHODS = ("nbx", "nbx05", "tsdf2", "tsdf4", "static")
+LABELS = {"nbx": "nbx-edge (1 m)", "nbx05": "nbx-edge (0.5 m)", "static": "static fusion (1 m)", "tsdf2": "TSDF (0.02 m)", "tsdf4": "TSDF (0.04 m)"}
 
 
 @dataclass
@@ -35,6 +40,8 @@ class MethodOptions:
     queries_per_axis: int | None = None  # None: the configuration's default (25 at 1 m)
     decode_every_frame: bool = False     # False: decode once at the end (the paper's reconstruction
     #                                      runs); True: the onboard behaviour, every dirty voxel per frame
+    static_max_points: int = 1_000_000   # cap on the accumulated cloud of the static baseline
+    seed: int = 0                        # static baseline's per-frame sampling
     edge_overrides: dict = field(default_factory=dict)  # any other EdgeConfig fields
 
 
@@ -61,24 +68,31 @@ class TsdfMethod:
         return self.map.is_free_batch(segments, radius_m, unknown_is_free)
 
 
+def edge_config(seq: EvalSequence, options: MethodOptions, half_metre: bool = False, **overrides):
+    """EdgeConfig of an nbx method for seq (CPU configuration, or the 0.5 m one)."""
+    from nbx_edge.config import EdgeConfig
+
+    kw = dict(T_net_map=np.asarray(seq.T_net_world).tolist(), sampling_ratio=options.sampling_ratio,
+              model_precision=options.model_precision)
+    if half_metre:
+        kw.update(voxel_size_m=0.5, input_size_m=0.7)
+    if options.queries_per_axis is not None:
+        kw["queries_per_axis"] = options.queries_per_axis
+    elif half_metre:
+        kw["queries_per_axis"] = 13  # same ~4 cm node spacing as 25 per metre
+    if not options.decode_every_frame:
+        kw["decode_max_voxels_per_frame"] = 1  # 0 would mean "all"; 1 defers nearly all to flush()
+    kw.update(options.edge_overrides)
+    kw.update(overrides)
+    return EdgeConfig(**kw)
+
+
 class NbxMethod:
     def __init__(self, seq: EvalSequence, options: MethodOptions, half_metre: bool = False):
-        from nbx_edge.config import EdgeConfig
         from nbx_edge.edge import Edge
 
-        kw = dict(T_net_map=np.asarray(seq.T_net_world).tolist(), sampling_ratio=options.sampling_ratio,
-                  model_precision=options.model_precision)
-        if half_metre:
-            kw.update(voxel_size_m=0.5, input_size_m=0.7)
-        if options.queries_per_axis is not None:
-            kw["queries_per_axis"] = options.queries_per_axis
-        elif half_metre:
-            kw["queries_per_axis"] = 13  # same ~4 cm node spacing as 25 per metre
-        if not options.decode_every_frame:
-            kw["decode_max_voxels_per_frame"] = 1  # 0 would mean "all"; 1 defers nearly all to flush()
-        kw.update(options.edge_overrides)
         self.intrinsics = seq.intrinsics
-        self.edge = Edge(EdgeConfig(**kw), models=options.models_dir)
+        self.edge = Edge(edge_config(seq, options, half_metre), models=options.models_dir)
 
     def integrate(self, depth_mm: np.ndarray, T_world_cam: np.ndarray) -> None:
         self.edge.integrate(depth_mm, T_world_cam, self.intrinsics)
@@ -105,6 +119,51 @@ class NbxMethod:
                 "voxels_decoded_total": s["voxels_decoded_total"], "map_bytes": s["map_bytes"]}
 
 
+class _NoFusion:
+    """Nets with the fusion step replaced by the identity (static fusion decodes raw latents)."""
+
+    def __init__(self, nets):
+        self._nets = nets
+
+    def __getattr__(self, name):
+        return getattr(self._nets, name)
+
+    def fuse(self, latent_mean):
+        return np.ascontiguousarray(latent_mean, dtype=np.float32)
+
+
+class StaticMethod(NbxMethod):
+    def __init__(self, seq: EvalSequence, options: MethodOptions):
+        from nbx_edge.edge import Edge, get_nets
+
+        cfg = edge_config(seq, options, voxel_update_threshold=0.0, carve_free_space=False)
+        self.intrinsics = seq.intrinsics
+        self.edge = Edge(cfg, models=_NoFusion(get_nets(cfg, options.models_dir)))
+        self.sampling_ratio = options.sampling_ratio
+        self.max_points = options.static_max_points
+        self.rng = np.random.default_rng(options.seed)
+        self.points: list[np.ndarray] = []
+
+    def integrate(self, depth_mm: np.ndarray, T_world_cam: np.ndarray) -> None:
+        from nbx_edge.eval.sequences import camera_points
+
+        p = camera_points(depth_mm, self.intrinsics, depth_max_m=self.edge.config.depth_max_m)
+        p = p[self.rng.choice(len(p), size=int(len(p) * self.sampling_ratio), replace=False)]
+        self.points.append((p @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]).astype(np.float32))
+
+    def finish(self) -> None:
+        pts = np.concatenate(self.points) if self.points else np.zeros((0, 3), np.float32)
+        if len(pts) > self.max_points:
+            pts = pts[self.rng.choice(len(pts), size=self.max_points, replace=False)]
+        self.points = []
+        if len(pts):
+            self.edge.integrate_points(pts, pts.mean(axis=0))
+        self.edge.flush()
+
+    def is_free_batch(self, segments, radius_m: float, unknown_is_free: bool = False):
+        return None
+
+
 def get_method(name: str, seq: EvalSequence, options: MethodOptions = MethodOptions()):
     """A fresh, empty map of method `name` (one of METHODS) for sequence seq."""
     if name == "tsdf2":
@@ -115,4 +174,6 @@ def get_method(name: str, seq: EvalSequence, options: MethodOptions = MethodOpti
         return NbxMethod(seq, options)
     if name == "nbx05":
         return NbxMethod(seq, options, half_metre=True)
+    if name == "static":
+        return StaticMethod(seq, options)
     raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")

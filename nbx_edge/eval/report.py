@@ -7,7 +7,8 @@ import json
 from pathlib import Path
 
 # Paper pairing: equal bytes per m^3 (TSDF 2 cm ~ 0.5 m voxels, TSDF 4 cm ~ 1 m voxels).
-PAIRS = (("tsdf2", "nbx05"), ("tsdf4", "nbx"))
+# Static fusion vs sequential fusion: the paper's Table 2.
+PAIRS = (("tsdf2", "nbx05"), ("tsdf4", "nbx"), ("static", "nbx"))
 # (key, header, lower is better)
 COLUMNS = (("accuracy_m", "Accuracy (m)", True), ("completeness_m", "Completeness (m)", True),
            ("recall", "Recall", False), ("recall_no_floor", "Recall*", False),
@@ -25,7 +26,7 @@ def _pairs(methods: list[str]) -> list[tuple[str, str]]:
     pairs = [(a, b) for a, b in PAIRS if a in methods and b in methods]
     used = {m for p in pairs for m in p}
     left = [m for m in methods if m.startswith("tsdf") and m not in used]
-    right = [m for m in methods if not m.startswith("tsdf")]
+    right = [m for m in methods if m.startswith("nbx")]
     pairs += [(a, right[0]) for a in left if right]
     return pairs
 
@@ -77,8 +78,9 @@ def table_markdown(meta: dict, rows: list[dict]) -> str:
               "| method | sigma_T (m) | " + " | ".join(f"r = {k} m" for k in radii) + " |",
               "|---" * (len(radii) + 2) + "|"]
     for r in rows:
-        cells = [f"{_fmt(r['safety_by_radius'][k]['false_free_rate'])} / "
-                 f"{_fmt(r['safety_by_radius'][k]['false_blocked_rate'])}" for k in radii]
+        by = r["safety_by_radius"]
+        cells = [f"{_fmt(by[k]['false_free_rate'])} / {_fmt(by[k]['false_blocked_rate'])}" if k in by else "n/a"
+                 for k in radii]
         lines.append(f"| {r['label']} | {r['sigma_t']:.3f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
