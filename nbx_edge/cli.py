@@ -168,7 +168,9 @@ def eval_cmd(
     models: str = typer.Option(None, "--models", help="exported model folder for nbx (default: bundled)"),
     quick: bool = typer.Option(False, "--quick", help="CI-sized: 100 frames, sigma_T 0 and 0.075 (unless given)"),
     yaw_noise: float = typer.Option(0.0, "--yaw-noise-deg", help="extra yaw noise sigma (deg), all sigma_T"),
+    noise_all_axes: bool = typer.Option(False, "--noise-all-axes", help="translation noise on x, y and z"),
     input_fraction: float = typer.Option(0.05, "--input-fraction", help="nbx input sampling (paper Table 3)"),
+    queries: int = typer.Option(None, "--queries", help="nbx occupancy nodes per voxel axis (default 25; 13 at 0.5 m)"),
     decode_every_frame: bool = typer.Option(False, "--decode-every-frame", help="nbx decodes every frame (onboard)"),
     precision: str = typer.Option("int8", "--precision", help="nbx model precision: int8 | fp32"),
     samples: int = typer.Option(500_000, "--samples", help="surface samples per mesh"),
@@ -184,10 +186,11 @@ def eval_cmd(
         noise_m = tuple(float(s) for s in noise.split(",")) if noise else (QUICK_NOISE if quick else PAPER_NOISE)
         config = EvalConfig(
             out_dir=out, data_dir=data, sim_seed=sim, n_frames=frames if frames is not None else (QUICK_FRAMES if quick else None),
-            noise_m=noise_m, yaw_noise_deg=yaw_noise, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+            noise_m=noise_m, yaw_noise_deg=yaw_noise, noise_all_axes=noise_all_axes, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
             noise_seed=seed, n_samples=samples, n_segments=segments, reference_voxel_m=reference_voxel,
             progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
-                                                "model_precision": precision, "decode_every_frame": decode_every_frame})
+                                                "model_precision": precision, "decode_every_frame": decode_every_frame,
+                                                "queries_per_axis": queries})
         run_eval(config)
     except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError
         typer.echo(f"error: {e}", err=True)

@@ -4,7 +4,7 @@ For each sigma_T the noisy poses are drawn once (fixed seed) and every method in
 those frames and poses into a fresh map; then its mesh is scored against the ground truth and its
 `is_free_batch` against the GT clearances of the planner segments (built once per sequence from
 clean poses). seconds_per_frame = (all integrate calls + the final flush) / frames, wall clock, on
-this machine. Rows are appended to OUT/results.json as they finish (a partial run keeps its rows).
+this machine (for the TSDF the finish step builds its query grid). Rows are appended to OUT/results.json as they finish (a partial run keeps its rows).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ class EvalConfig:
     n_frames: int | None = None          # None: all (Redwood) / 300 (sim)
     noise_m: tuple = PAPER_NOISE         # sigma_T values (m), horizontal translation
     yaw_noise_deg: float = 0.0           # extra yaw noise (paper supplementary), same for all sigma_T
+    noise_all_axes: bool = False         # translation noise on x, y and z (paper supplementary)
     methods: tuple = ("nbx", "tsdf2", "tsdf4")
     noise_seed: int = 0
     n_samples: int = 500_000             # surface samples per mesh (GT and each method)
@@ -104,11 +105,13 @@ def run_eval(config: EvalConfig) -> list[dict]:
     log(f"planner segments: {config.n_segments} per radius {list(segments)}, {time.perf_counter() - t0:.1f} s")
     meta = {"sequence": seq.name, "frames": len(seq), "ground_truth": gt.kind,
             "floor_height_m": gt.floor_height_m, "up_axis": gt.up_axis,
-            "noise_axes": [a for a in "xyz" if "xyz".index(a) != gt.up_axis], "config": asdict(config),
+            "noise_axes": [a for a in "xyz" if config.noise_all_axes or "xyz".index(a) != gt.up_axis],
+            "config": asdict(config),
             "machine": platform.processor() or platform.machine()}
     rows: list[dict] = []
     for sigma in config.noise_m:
-        poses = perturb_poses(seq.T_world_cam, sigma, seq.up_axis, config.noise_seed, config.yaw_noise_deg)
+        poses = perturb_poses(seq.T_world_cam, sigma, seq.up_axis, config.noise_seed, config.yaw_noise_deg,
+                              all_axes=config.noise_all_axes)
         for name in config.methods:
             method = get_method(name, seq, options)
             spf = run_map(method, seq, poses, config.progress, f"{name} sigma_T={sigma:g}")
