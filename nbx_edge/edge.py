@@ -35,6 +35,7 @@ OCCUPIED = int(qry.OCCUPIED)
 
 DECODE_CHUNK = 8  # voxels per fusion+decoder call
 MAX_VOXELS_PER_RAY = 4096
+STAGES = ("sample", "bin", "allocate", "encode", "fuse", "decode", "blend_summary", "publish")
 
 
 def get_nets(config: EdgeConfig, models=None):
@@ -71,8 +72,31 @@ class Edge:
         self._voxels_encoded_total = 0
         self._voxels_decoded_total = 0
         self._last_stamp = None
-        self._time_s = defaultdict(float)
-        self._time_n = defaultdict(int)
+        # every stage key exists from the start, so stats() can read them while a frame runs
+        self._time_s = defaultdict(float, {k: 0.0 for k in STAGES})
+        self._time_n = defaultdict(int, {k: 0 for k in STAGES})
+        self._warm_up_kernels()
+
+    def _warm_up_kernels(self) -> None:
+        """Compile (or load from the numba cache) every kernel before the first frame arrives."""
+        cfg = self.config
+        pts = np.array([[0.1, 0.2, 0.3], [0.5, 0.5, 0.5]], np.float32)
+        geo.bin_points(pts, self._origin, cfg.voxel_size_m, cfg.input_size_m, cfg.voxel_update_threshold)
+        geo.voxel_keys_of_points(pts, self._origin, cfg.voxel_size_m)
+        geo.carve_rays(pts, np.zeros(3), self._origin, cfg.voxel_size_m, 8)
+        depth = np.zeros((2, 2), np.uint16)
+        pix = geo.valid_pixels(depth, 1000.0, 0.0, 3.0)
+        geo.valid_pixels(depth.astype(np.float32), 1.0, 0.0, 3.0)
+        geo.pixels_to_camera_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0)
+        geo.sample_without_replacement(4, 2, 0)
+        scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes)
+        scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64))
+        maps = scratch.query_arrays()
+        seg = np.zeros((1, 2, 3))
+        qry.is_free_batch(maps, seg, 0.1, False, self._origin, self._spacing, self._n, self._thr_q)
+        qry.occupancy_batch(maps, seg[0], self._origin, self._spacing, self._n, self._thr_q)
+        qry.ray_ranges(maps, np.zeros(3), np.array([[1.0, 0.0, 0.0]]), 0.1, 0.05, self._origin, self._spacing,
+                       self._n, self._thr_q)
 
     # --- integration ----------------------------------------------------------------------------
     def integrate(self, depth: np.ndarray, T_map_cam: np.ndarray, intrinsics: Intrinsics, stamp=None) -> dict:
@@ -152,8 +176,8 @@ class Edge:
             latents = self.nets.encode(np.ascontiguousarray(pts[pidx]), cidx, ilo, ihi)
             self.map.accumulate(dense, np.asarray(latents, np.float32))
             self._tick("encode", t0)
-        decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame,
-                                     hit_slots=hit_slots, observed_slots=carve_slots)
+        decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame, hit_slots=hit_slots,
+                                     observed_slots=carve_slots, encoded_slots=enc_slots)
         self._frames += 1
         self._points += int(pts.shape[0])
         self._voxels_encoded_total += int(keys.shape[0])
@@ -166,7 +190,7 @@ class Edge:
         with self._write_lock:
             return self._decode_dirty(0)
 
-    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None) -> int:
+    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None, encoded_slots=None) -> int:
         """Fusion + decoder on dirty voxels (into new buffers), then one publish under the lock."""
         cfg = self.config
         m = self.map
@@ -206,9 +230,10 @@ class Edge:
         t0 = time.perf_counter()
         with self._query_lock:
             if dirty.shape[0]:
-                m.publish(hit_slots, observed_slots, grids_idx, grids, bm, vm, decoded_idx=dirty)
+                m.publish(hit_slots, observed_slots, grids_idx, grids, bm, vm, decoded_idx=dirty,
+                          encoded_slots=encoded_slots)
             else:
-                m.publish(hit_slots, observed_slots)
+                m.publish(hit_slots, observed_slots, encoded_slots=encoded_slots)
         self._tick("publish", t0)
         self._voxels_decoded_total += int(dirty.shape[0])
         return int(dirty.shape[0])

@@ -129,9 +129,12 @@ def block_summary(logits, nb):
 
 
 @njit(cache=True, nogil=True)
-def _publish_states(qstate, hit, dense, hit_slots, observed_slots):
+def _publish_states(qstate, hit, dense, hit_slots, observed_slots, encoded_slots):
     for s in hit_slots:
         hit[s] = True
+        if qstate[s] == VOXEL_FREE:
+            qstate[s] = VOXEL_UNKNOWN
+    for s in encoded_slots:  # latents pending a first decode: not free any more
         if qstate[s] == VOXEL_FREE:
             qstate[s] = VOXEL_UNKNOWN
     for s in observed_slots:
@@ -244,7 +247,7 @@ class NeuralMap:
 
     # --- publication (caller holds the query lock) ----------------------------------------------
     def publish(self, hit_slots=None, observed_slots=None, dense_idx=None, logits_q=None,
-                block_max=None, voxel_max=None, decoded_idx=None) -> None:
+                block_max=None, voxel_max=None, decoded_idx=None, encoded_slots=None) -> None:
         """Make one frame's effect visible: hits, observed free voxels, new grids of dense_idx.
 
         decoded_idx: the voxels whose decode this is (dirty cleared); default dense_idx.
@@ -259,7 +262,8 @@ class NeuralMap:
         empty = np.empty(0, np.int64)
         _publish_states(self.qstate, self.hit, self.dense,
                         empty if hit_slots is None else np.asarray(hit_slots, np.int64),
-                        empty if observed_slots is None else np.asarray(observed_slots, np.int64))
+                        empty if observed_slots is None else np.asarray(observed_slots, np.int64),
+                        empty if encoded_slots is None else np.asarray(encoded_slots, np.int64))
 
     # --- introspection --------------------------------------------------------------------------
     def state_counts(self) -> dict:

@@ -141,6 +141,14 @@ def test_bad_input_is_refused_and_loses_nothing(edge, sim):
     assert edge.stats()["frames"] == before["frames"] and edge.stats()["voxels_allocated"] == before["voxels_allocated"]
 
 
+def test_empty_frame(nets, sim):
+    _, intr, frames = sim
+    e = Edge(EdgeConfig(map_frame="enu"), models=nets)
+    r = e.integrate(np.zeros_like(frames[0].depth_mm), frames[0].T_world_cam, intr)
+    assert r == {"points": 0, "voxels_encoded": 0, "voxels_decoded": 0, "voxels_observed": 0}
+    assert e.stats()["voxels_allocated"] == 0 and not e.is_free(np.zeros((2, 3)))
+
+
 def test_save_load_round_trip_and_corrupt_file(edge, nets, sim, tmp_path):
     _, intr, frames = sim
     p = tmp_path / "map.nbxmap"
