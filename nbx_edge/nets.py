@@ -6,9 +6,10 @@ input volume [crop_lo, crop_hi] (1.2 m for the paper's CPU configuration); laten
 
 The model folder is what `tools/export/to_onnx.py` writes: `encoder`, `fusion`, `decoder` (latent ->
 feature volume) and `decoder_mlp` (query point + sampled feature -> logit) graphs in fp32 and static
-INT8 (QDQ), and `manifest.json` with their sha256 and the configuration the nets assume. The
-decoder's trilinear feature sampling (align_corners, border, continuous index pn * 23) is a numba
-kernel here, shared by `decode_grid` and `decode_points`.
+INT8 (QDQ; the manifest's `graphs` maps each graph to its file per precision), and `manifest.json`
+with their sha256 and the configuration the nets assume. numba does the binning (point -> occupied
+(crop, cell)) and the decoder's trilinear feature sampling (align_corners, border, continuous index
+pn * 23), shared by `decode_grid` and `decode_points`; onnxruntime runs the nets.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 GRAPHS = ("encoder", "fusion", "decoder", "decoder_mlp")
 PRECISIONS = ("int8", "fp32")
-_MLP_CHUNK = 1 << 17     # query points per decoder_mlp call (bounds the intermediate memory)
+_MLP_CHUNK = 4096        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident (2x)
 
 
 class ModelError(RuntimeError):
@@ -73,6 +74,50 @@ def verify_files(model_dir: Path, manifest: dict, names) -> None:
         if actual != entry["sha256"]:
             raise ModelError(f"{path}: sha256 mismatch: manifest expects {entry['sha256']}, file has {actual} "
                              f"(file changed after export; re-export or restore it)")
+
+
+GRID = 24
+N_CELLS = GRID ** 3
+
+
+@njit(cache=True)
+def _compact_cells(key, n_crops):
+    """key [N] = crop * (24^3 + 1) + cell -> pool_index [N] (first-seen order), cell_count [U],
+    grid_gather [B * 24^3] (the occupied cell of each grid cell, U where empty; cell 24^3, the
+    reference's overflow cell, is pooled but feeds no grid cell)."""
+    stride = N_CELLS + 1
+    slot = np.full(n_crops * stride, -1, np.int64)
+    pool = np.empty(key.shape[0], np.int64)
+    first = np.empty(key.shape[0], np.int64)
+    u = 0
+    for i in range(key.shape[0]):
+        k = key[i]
+        if slot[k] < 0:
+            slot[k] = u
+            first[u] = k
+            u += 1
+        pool[i] = slot[k]
+    count = np.zeros((u, 1), np.float32)
+    for i in range(key.shape[0]):
+        count[pool[i], 0] += 1.0
+    gather = np.full(n_crops * N_CELLS, u, np.int64)
+    for c in range(u):
+        b = first[c] // stride
+        cell = first[c] - b * stride
+        if cell < N_CELLS:
+            gather[b * N_CELLS + cell] = c
+    return pool, count, gather
+
+
+def bin_cells(points: np.ndarray, crop_index: np.ndarray, crop_lo: np.ndarray, crop_hi: np.ndarray):
+    """Encoder binning: pn = (p - lo) / (hi - lo) (float32), cell = int(pn * 24) flattened
+    ix + 24 (iy + 24 iz) as the reference (no per-axis clamp, > 24^3 clamped to 24^3), then the
+    occupied (crop, cell) pairs. Returns (pool_index [N], cell_count [U,1], grid_gather [B*24^3])."""
+    lo = crop_lo[crop_index]
+    pn = (points - lo) / (crop_hi[crop_index] - lo)
+    x = (pn * np.float32(GRID)).astype(np.int64)
+    cells = np.minimum(x[:, 0] + GRID * (x[:, 1] + GRID * x[:, 2]), N_CELLS)
+    return _compact_cells(crop_index * (N_CELLS + 1) + cells, crop_lo.shape[0])
 
 
 @njit(cache=True)
@@ -224,7 +269,9 @@ class Nets:
             i = int(np.argmax(outside))
             raise ValueError(f"{int(outside.sum())} points lie outside their crop's input volume, e.g. point {i} "
                              f"{pts[i].tolist()} not in crop {ci[i]} [{lo[ci[i]].tolist()}, {hi[ci[i]].tolist()}]")
-        return self._s["encoder"].run(None, {"points": pts, "crop_index": ci, "crop_lo": lo, "crop_hi": hi})[0]
+        pool, count, gather = bin_cells(pts, ci, lo, hi)
+        return self._s["encoder"].run(None, {"points": pts, "pool_index": pool, "cell_count": count,
+                                             "grid_gather": gather})[0]
 
     def fuse(self, latent_mean) -> np.ndarray:
         """latent_mean [B,128,6,6,6] (latent_sum / count) -> fused latents [B,128,6,6,6]."""

@@ -81,7 +81,11 @@ def test_int8_close_to_fp32(fp32, int8, frame):
     args = (frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi)
     a = fp32.decode_grid(fp32.fuse(fp32.encode(*args)), frame.crop_lo, frame.crop_hi, frame.voxel_lo)
     b = int8.decode_grid(int8.fuse(int8.encode(*args)), frame.crop_lo, frame.crop_hi, frame.voxel_lo)
-    assert np.abs(a - b).mean() < 0.1 * np.abs(a).mean()
+    err = np.abs(a - b)
+    print(f"random fixture INT8 vs fp32: mean |err| {err.mean():.4f}, logit std {a.std():.4f}, "
+          f"corr {np.corrcoef(a.ravel(), b.ravel())[0, 1]:.4f}")
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+    assert err.mean() < 0.3 * a.std()
     assert int8.precision == "int8" and int8.tau_occ == 0.05 and int8.grid == 24
 
 

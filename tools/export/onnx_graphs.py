@@ -2,11 +2,17 @@
 
 | file | inputs | outputs |
 | --- | --- | --- |
-| encoder.onnx | points [N,3] f32 world, crop_index [N] i64, crop_lo [B,3], crop_hi [B,3] | latents [B,128,6,6,6] |
+| encoder.onnx | points [N,3] f32 world, pool_index [N] i64, cell_count [U,1] f32, grid_gather [B*24^3] i64 | latents [B,128,6,6,6] |
 | fusion.onnx | latent_mean [B,128,6,6,6] | latents [B,128,6,6,6] |
 | decoder.onnx | latents [B,128,6,6,6] | volume [B,32,24,24,24] ([C,z,y,x]) |
 | decoder_mlp.onnx | points [K,3] f32 world, features [K,32] (trilinear samples of the volume) | logits [K] |
 
+The encoder's inputs come from the runtime's numba binning (nbx_edge.nets.bin_cells), so the per-cell
+max pooling scatters into the U occupied cells only. Restructurings against the plain trace (same
+maths, checked against the golden vectors): the pos-enc is applied as sin/cos halves of fc_pos/fc_p
+(no 60-column concat), GroupNorm is two-pass with staged means (ORT's long float32 reductions are off
+by 1e-3), and each decoder stage's nearest-upsample + GN + conv runs as a sub-pixel conv at the low
+resolution (SubPixelUpConv).
 The decoder is split at the feature volume so that the runtime samples it its own way (a separable
 linear map for the 25^3 grid of a voxel, trilinear gathers for arbitrary points).
 """
@@ -21,18 +27,26 @@ from torch import nn
 from tools.export import nets_torch as nt
 
 
-def positional_encoding_onnx(p: torch.Tensor) -> torch.Tensor:
-    """nets_torch.positional_encoding with remainder written as fmod + sign fix, which exports to the
-    exact ONNX Mod(fmod=1) (the exporter's remainder, a - b floor(a/b), is off by an ulp of p, and the
-    2^9 pi band amplifies that to ~0.02 rad)."""
+def _pe_args(p: torch.Tensor) -> torch.Tensor:
+    """[K,3] world points -> [K,30] float32 arguments 2^l pi q_a (column 3l + a) of the pos-enc, with
+    remainder written as fmod + sign fix: that exports to the exact ONNX Mod(fmod=1), while the
+    exporter's remainder (a - b floor(a/b)) is off by an ulp of p, which the 2^9 pi band turns into
+    ~0.02 rad."""
     r = torch.fmod(p, nt.UNIT_SIZE_M)
     r = torch.where(r < 0, r + nt.UNIT_SIZE_M, r) / nt.UNIT_SIZE_M
     q = 2.0 * r - 1.0
-    out = []
-    for freq in nt.FREQS:
-        out.append(torch.sin(freq * q))
-        out.append(torch.cos(freq * q))
-    return torch.cat(out, dim=-1)
+    freqs = torch.tensor(nt.FREQS, dtype=torch.float32).reshape(1, -1, 1)
+    return (q[:, None, :] * freqs).reshape(-1, 3 * nt.N_FREQ)
+
+
+def pe_linear(fc: nn.Linear, p: torch.Tensor) -> torch.Tensor:
+    """fc(positional_encoding(p)) without materialising the 60 columns: the sin and cos halves of
+    fc's weight (columns 6l + a and 6l + 3 + a) are applied to sin/cos of the [K,30] arguments."""
+    w = fc.weight.reshape(fc.weight.shape[0], nt.N_FREQ, 2, 3)
+    w_sin = w[:, :, 0, :].reshape(fc.weight.shape[0], -1)
+    w_cos = w[:, :, 1, :].reshape(fc.weight.shape[0], -1)
+    args = _pe_args(p)
+    return torch.sin(args) @ w_sin.t() + torch.cos(args) @ w_cos.t() + fc.bias
 
 
 class TwoPassGroupNorm(nn.Module):
@@ -69,39 +83,68 @@ def _exportable(module: nn.Module) -> nn.Module:
 
 
 class EncoderGraph(nn.Module):
+    """Inputs from the runtime's binning (nbx_edge.nets.bin_cells): points [N,3], pool_index [N] (the
+    point's occupied (crop, cell), 0..U-1), cell_count [U,1] float32, grid_gather [B*24^3] (occupied
+    cell feeding each grid cell, U for empty cells)."""
+
     def __init__(self, encoder: nt.Encoder):
         super().__init__()
         self.enc = _exportable(encoder)
 
-    def forward(self, points, crop_index, crop_lo, crop_hi):
-        n_crops = crop_lo.shape[0]
-        pn = (points - crop_lo[crop_index]) / (crop_hi[crop_index] - crop_lo[crop_index])
-        x = (pn * nt.GRID).long()
-        cells = torch.clamp(x[:, 0] + nt.GRID * (x[:, 1] + nt.GRID * x[:, 2]), max=nt.N_CELLS)
-        pool_index = crop_index * nt.POOL_STRIDE + cells
-        n_pool = n_crops * nt.POOL_STRIDE
+    def forward(self, points, pool_index, cell_count, grid_gather):
         e = self.enc
-        net = e.blocks[0](e.fc_pos(positional_encoding_onnx(points)))
+        n_cells = cell_count.shape[0]
+        net = e.blocks[0](pe_linear(e.fc_pos, points))
         idx = pool_index[:, None].expand(-1, nt.HIDDEN)
         for block in e.blocks[1:]:
-            pooled = torch.full((n_pool, nt.HIDDEN), float("-inf")).scatter_reduce(0, idx, net, reduce="amax")
+            pooled = torch.full((n_cells, nt.HIDDEN), float("-inf")).scatter_reduce(0, idx, net, reduce="amax")
             net = block(torch.cat([net, pooled[pool_index]], dim=1))
         feat = e.fc_c(net)
-        total = torch.zeros(n_pool, nt.C_DIM).scatter_add(0, idx, feat)
-        count = torch.zeros(n_pool).scatter_add(0, pool_index, torch.ones_like(points[:, 0]))
-        grid = total / torch.clamp(count, min=1.0)[:, None]
-        grid = grid.reshape(n_crops, nt.POOL_STRIDE, nt.C_DIM)[:, : nt.N_CELLS]
-        grid = grid.reshape(n_crops, nt.GRID, nt.GRID, nt.GRID, nt.C_DIM).permute(0, 4, 1, 2, 3)
+        mean = torch.zeros(n_cells, nt.C_DIM).scatter_add(0, idx, feat) / cell_count
+        grid = torch.cat([mean, torch.zeros(1, nt.C_DIM)], dim=0)[grid_gather]
+        grid = grid.reshape(-1, nt.GRID, nt.GRID, nt.GRID, nt.C_DIM).permute(0, 4, 1, 2, 3)
         return e.unet3d(grid)
+
+
+class SubPixelUpConv(nn.Module):
+    """nearest-upsample x2 -> GroupNorm -> Conv3d 3^3 (pad 1) -> ReLU, computed at the low resolution:
+    GroupNorm commutes with the upsampling (same statistics), and the 3^3 conv of an upsampled volume
+    is, for each of the 8 output parities, a 2^3 conv of the low-res volume with summed taps (per axis
+    parity 0: (w0, w1 + w2) on (i-1, i); parity 1: (w0 + w1, w2) on (i, i+1)). One conv with 8x the
+    output channels over the padded input, then an interleave: 2.1-2.7x fewer MACs, no Resize."""
+
+    def __init__(self, gn: nn.Module, conv: nn.Conv3d):
+        super().__init__()
+        self.gn = gn
+        w = conv.weight.detach()
+        taps = torch.tensor([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], dtype=w.dtype)  # [parity, tap, k]
+        wp = torch.einsum("adk,bel,cfm,oiklm->abcoidef", taps, taps, taps, w)
+        self.c_out = w.shape[0]
+        self.weight = nn.Parameter(wp.reshape(8 * self.c_out, w.shape[1], 2, 2, 2), requires_grad=False)
+
+    def forward(self, x):
+        y = torch.relu(torch.nn.functional.conv3d(self.gn(x), self.weight, padding=1))
+        b, m = y.shape[0], y.shape[-1]
+        n = m - 1
+        y = y.reshape(b, 2, 2, 2, self.c_out, m, m, m)
+        parts = [y[:, pz, py, px, :, pz:pz + n, py:py + n, px:px + n]
+                 for pz in (0, 1) for py in (0, 1) for px in (0, 1)]
+        y = torch.stack(parts, dim=1).reshape(b, 2, 2, 2, self.c_out, n, n, n)
+        return y.permute(0, 4, 5, 1, 6, 2, 7, 3).reshape(b, self.c_out, 2 * n, 2 * n, 2 * n)
 
 
 class DecoderVolumeGraph(nn.Module):
     def __init__(self, decoder: nt.Decoder):
         super().__init__()
         self.dec = _exportable(decoder)
+        self.up = nn.ModuleList([SubPixelUpConv(d.basic_module.SingleConv1.groupnorm, d.basic_module.SingleConv1.conv)
+                                 for d in self.dec.unet3d.decoders])
 
     def forward(self, latents):
-        return self.dec.feature_volume(latents)
+        x = latents
+        for up, d in zip(self.up, self.dec.unet3d.decoders):
+            x = d.basic_module.SingleConv2(up(x))
+        return self.dec.unet3d.final_conv(x)
 
 
 class DecoderMLPGraph(nn.Module):
@@ -110,7 +153,11 @@ class DecoderMLPGraph(nn.Module):
         self.dec = decoder
 
     def forward(self, points, features):
-        return self.dec.mlp(positional_encoding_onnx(points), features)
+        d = self.dec
+        net = pe_linear(d.fc_p, points)
+        for fc_c, block in zip(d.fc_c, d.blocks):
+            net = block(net + fc_c(features))
+        return d.fc_out(torch.relu(net)).squeeze(-1)
 
 
 GRAPHS = ("encoder", "fusion", "decoder", "decoder_mlp")
@@ -119,14 +166,16 @@ GRAPHS = ("encoder", "fusion", "decoder", "decoder_mlp")
 def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet):
     """name -> (module, example inputs, input names, output names, dynamic axes)."""
     g = torch.Generator().manual_seed(0)
-    n, b, k = 64, 2, 100
-    lo = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    pts = lo.repeat_interleave(n // b, 0) + 1.2 * torch.rand(n, 3, generator=g)
+    n, u, b, k = 64, 40, 2, 100
+    pool = torch.cat([torch.arange(u), torch.randint(0, u, (n - u,), generator=g)])
+    gather = torch.full((b * nt.N_CELLS,), u, dtype=torch.long)
+    gather[torch.randperm(b * nt.N_CELLS, generator=g)[:u]] = torch.arange(u)
     lat = torch.randn(b, *nt.LATENT_SHAPE, generator=g)
     return {
-        "encoder": (EncoderGraph(encoder), (pts, torch.arange(n) // (n // b), lo, lo + 1.2),
-                    ["points", "crop_index", "crop_lo", "crop_hi"], ["latents"],
-                    {"points": {0: "n"}, "crop_index": {0: "n"}, "crop_lo": {0: "b"}, "crop_hi": {0: "b"},
+        "encoder": (EncoderGraph(encoder),
+                    (torch.rand(n, 3, generator=g), pool, torch.bincount(pool, minlength=u).float()[:, None], gather),
+                    ["points", "pool_index", "cell_count", "grid_gather"], ["latents"],
+                    {"points": {0: "n"}, "pool_index": {0: "n"}, "cell_count": {0: "u"}, "grid_gather": {0: "g"},
                      "latents": {0: "b"}}),
         "fusion": (fusion, (lat,), ["latent_mean"], ["latents"], {"latent_mean": {0: "b"}, "latents": {0: "b"}}),
         "decoder": (DecoderVolumeGraph(decoder), (lat,), ["latents"], ["volume"],

@@ -28,12 +28,16 @@ CONFIG = {"voxel_size_m": 1.0, "input_size_m": 1.2, "grid": 24, "latent_shape": 
           "feature_channels": 32, "pos_encoding_unit_m": 0.02, "query_grid_n": 25,
           "input_sampling": 0.05, "voxel_update_threshold": 0.05, "depth_trunc_m": 3.0,
           "frame": "network frame: y-up world, metres; volumes [C, z, y, x]"}
-QUANT_OPS = ["Conv", "MatMul", "Gemm"]
+# Quantized op types per graph: the convolutions (the cost). The PointNet and the decoder MLP stay fp32:
+# their 32-wide layers gained nothing measurable from INT8 here (QDQ overhead ~ the GEMM saving) and
+# lost accuracy.
+QUANT_OPS = {"encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv"], "decoder_mlp": []}
+CALIB_PERCENTILE = 99.999
 
 
 def _files(precision: str) -> dict[str, str]:
-    suffix = ".onnx" if precision == "fp32" else ".int8.onnx"
-    return {g: g + suffix for g in rt.GRAPHS}
+    """Graph -> file of a precision; graphs without quantized ops run their fp32 file in both."""
+    return {g: g + (".int8.onnx" if precision == "int8" and QUANT_OPS[g] else ".onnx") for g in rt.GRAPHS}
 
 
 def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
@@ -58,6 +62,8 @@ def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> d
     files = {}
     for p in precisions:
         for name in _files(p).values():
+            if name in files:
+                continue
             files[name] = {"sha256": rt.sha256_of(out_dir / name), "bytes": (out_dir / name).stat().st_size}
     manifest = {"format_version": rt.FORMAT_VERSION, "opset": OPSET,
                 "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -96,20 +102,26 @@ class _Reader:
         return next(self._it, None)
 
 
-def _calibration_feeds(nets: rt.Nets, frames, mlp_stride: int = 7) -> dict[str, list[dict]]:
+def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int = 0) -> dict[str, list[dict]]:
+    """Per-crop feeds (one crop per batch: the histogram calibrators need equal shapes) for every graph,
+    the later graphs fed with the fp32 outputs of the earlier ones."""
+    rng = np.random.default_rng(seed)
     feeds = {g: [] for g in rt.GRAPHS}
     for fc in frames:
-        feeds["encoder"].append({"points": fc.points, "crop_index": fc.crop_index,
-                                 "crop_lo": fc.crop_lo, "crop_hi": fc.crop_hi})
-        lat = nets.encode(fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi)
-        feeds["fusion"].append({"latent_mean": lat})
-        fused = nets.fuse(lat)
-        feeds["decoder"].append({"latents": fused})
-        vol = nets.feature_volume(fused)
-        q = rt.grid_queries(fc.voxel_lo).reshape(len(fc.voxel_lo), -1, 3)[:, ::mlp_stride]
-        pn = (q - fc.crop_lo[:, None]) / (fc.crop_hi - fc.crop_lo)[:, None]
-        feat = rt.sample_volume(vol, pn)
-        feeds["decoder_mlp"].append({"points": q.reshape(-1, 3), "features": feat.reshape(-1, feat.shape[-1])})
+        for b in range(len(fc.crop_lo)):
+            m = fc.crop_index == b
+            pts, ci = fc.points[m], np.zeros(int(m.sum()), np.int64)
+            lo, hi = fc.crop_lo[b:b + 1], fc.crop_hi[b:b + 1]
+            pool, count, gather = rt.bin_cells(pts, ci, lo, hi)
+            feeds["encoder"].append({"points": pts, "pool_index": pool, "cell_count": count, "grid_gather": gather})
+            lat = nets.encode(pts, ci, lo, hi)
+            feeds["fusion"].append({"latent_mean": lat})
+            fused = nets.fuse(lat)
+            feeds["decoder"].append({"latents": fused})
+            q = rt.grid_queries(fc.voxel_lo[b:b + 1]).reshape(1, -1, 3)
+            q = q[:, rng.choice(q.shape[1], mlp_points, replace=False)]
+            feat = rt.sample_volume(nets.feature_volume(fused), (q - lo[:, None]) / (hi - lo)[:, None])
+            feeds["decoder_mlp"].append({"points": q[0], "features": feat[0]})
     return feeds
 
 
@@ -118,15 +130,15 @@ def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     ort.set_default_logger_severity(3)     # calibration sessions warn about the tracer's scatter shapes
-    for g in rt.GRAPHS:
+    for g in (g for g in rt.GRAPHS if QUANT_OPS[g]):
         with tempfile.TemporaryDirectory() as tmp:
             quantize_static(str(out_dir / f"{g}.onnx"), str(out_dir / f"{g}.int8.onnx"),
                             _Reader(feeds[g], f"calibrating {g}", progress),
                             quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
-                            weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=QUANT_OPS,
-                            calibrate_method=CalibrationMethod.MinMax,
-                            extra_options={"CalibTensorRangeSymmetric": False, "WeightSymmetric": True,
-                                           "CalibMovingAverage": False, "CalibTempDir": tmp})
+                            weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=QUANT_OPS[g],
+                            calibrate_method=CalibrationMethod.Percentile,
+                            extra_options={"WeightSymmetric": True, "CalibPercentile": CALIB_PERCENTILE,
+                                           "CalibTempDir": tmp})
 
 
 def int8_agreement(fp32: rt.Nets, int8: rt.Nets, frames, tau_occ: float) -> dict:
@@ -211,7 +223,8 @@ def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, 
     _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
     q8 = rt.Nets.load(out_dir, "int8", threads=threads)
     extra["int8"] = {"quantization": {"format": "QDQ", "activations": "uint8 asymmetric", "weights":
-                                      "int8 symmetric per channel", "ops": QUANT_OPS, "calibration": "MinMax"},
+                                      "int8 symmetric per channel", "ops": QUANT_OPS,
+                                      "calibration": f"Percentile {CALIB_PERCENTILE}, one crop per batch"},
                      "calibration": {"source": desc, "n_frames": len(cal), "n_crops": sum(len(f.crop_lo) for f in cal)},
                      "agreement": int8_agreement(fp32, q8, held_out, tau_occ)}
     return _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
