@@ -9,7 +9,9 @@ Figures: encode_fps = frames / (sampling + binning + allocation + encoder time);
 = voxels decoded / (fusion + decoder time); overall_fps = frames / wall time of integrate();
 is_free_us_p50/p99 over single is_free calls (1 m segments, radius 0.3 m, random in the mapped
 box, from Python); per-stage mean ms per frame. The machine load (os.getloadavg) is recorded,
-as is an fp32 baseline on the same frames in the same run when int8 is benchmarked.
+as is an fp32 baseline on the same frames in the same run when int8 is benchmarked, and the
+process CPU time per frame (overall_fps_upper_estimate_unloaded = cpu_count / CPU s per frame: an
+upper-bound estimate of the unloaded figure, not a measurement).
 """
 
 from __future__ import annotations
@@ -29,7 +31,20 @@ GOALS = {"overall_fps": 10.0, "encode_fps": 30.0, "decode_voxels_per_s": 150.0, 
 DEFAULT_REDWOOD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "redwood_apartment_13k"
 
 
-def load_frames(data: str | None, n: int):
+def world_config(folder: Path, world: str | None) -> dict:
+    """EdgeConfig kwargs for a Redwood-style folder's world frame: "redwood" (the apartment frames,
+    aligned by A), "enu" or "ned"; None: "enu" if the folder has an intrinsics.json (written by the
+    simulator), else "redwood"."""
+    if world is None:
+        world = "enu" if (folder / "intrinsics.json").exists() else "redwood"
+    if world == "redwood":
+        return {"T_net_map": REDWOOD_T_NET_WORLD}
+    if world in ("enu", "ned"):
+        return {"map_frame": world}
+    raise ValueError(f"world must be 'redwood', 'enu' or 'ned', got {world!r}")
+
+
+def load_frames(data: str | None, n: int, world: str | None = None):
     """(description, config kwargs, intrinsics, [(depth, T_map_cam, stamp)])."""
     from nbx_edge.dataset import RedwoodFolder
 
@@ -37,7 +52,7 @@ def load_frames(data: str | None, n: int):
     if path is not None:
         folder = RedwoodFolder(path)
         frames = [(f.depth_mm, f.T_world_cam, f.stamp_s) for f in (folder[i] for i in range(min(n, len(folder))))]
-        return f"redwood:{path}", {"T_net_map": REDWOOD_T_NET_WORLD}, folder.intrinsics, frames
+        return f"folder:{path}", world_config(path, world), folder.intrinsics, frames
     from nbx_edge.sim import DepthCamera, make_flight, make_scene, simulate_frames
 
     scene = make_scene(seed=0, kind="apartment")
@@ -56,11 +71,13 @@ def _integrate_run(cfg: EdgeConfig, nets, intr, frames) -> tuple:
     edge = Edge(cfg, models=nets)
     per_frame = []
     t_all = time.perf_counter()
+    cpu0 = time.process_time()
     for depth, T, stamp in frames:
         t0 = time.perf_counter()
         r = edge.integrate(depth, T, intr, stamp=stamp)
         per_frame.append((time.perf_counter() - t0, r["voxels_encoded"], r["voxels_decoded"]))
     wall = time.perf_counter() - t_all
+    edge.bench_cpu_s = time.process_time() - cpu0
     return edge, per_frame, wall
 
 
@@ -82,6 +99,10 @@ def _figures(edge, per_frame, wall) -> dict:
         "frame_ms_p50": float(np.percentile([p[0] for p in per_frame], 50) * 1e3),
         "frame_ms_max": float(max(p[0] for p in per_frame) * 1e3),
         "stage_ms_per_frame": {k: v / nf for k, v in sorted(ms.items())},
+        # CPU seconds this process used per frame (all threads): on a shared machine the wall-clock
+        # figures above include waiting for other jobs' processes, this does not
+        "process_cpu_s_per_frame": edge.bench_cpu_s / nf,
+        "overall_fps_upper_estimate_unloaded": (os.cpu_count() or 1) * nf / edge.bench_cpu_s if edge.bench_cpu_s else None,
     }
 
 
@@ -130,12 +151,12 @@ def _query_figures(edge, n: int = 2000, seed: int = 0) -> dict:
 
 
 def run_bench(data=None, frames: int = 100, models=None, precision: str = "int8", json_only: bool = False,
-              baseline_frames: int = 10) -> dict:
+              baseline_frames: int = 10, world: str | None = None) -> dict:
     """Run the benchmark and print its JSON (plus a short table unless json_only)."""
     from nbx_edge.edge import get_nets
 
     load_start = os.getloadavg()
-    desc, cfg_kw, intr, fr = load_frames(data, frames)
+    desc, cfg_kw, intr, fr = load_frames(data, frames, world)
     if not fr:
         raise SystemExit("no frames to benchmark")
     cfg = EdgeConfig(model_precision=precision, model_dir=str(models) if models else None, **cfg_kw)

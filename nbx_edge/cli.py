@@ -34,11 +34,15 @@ def bench(
     models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
     precision: str = typer.Option("int8", "--precision", help="int8 | fp32"),
     json_out: bool = typer.Option(False, "--json", help="print only the JSON report"),
+    world: str = typer.Option(None, "--world", help="world frame of --data: redwood | enu | ned "
+                              "(default: enu if the folder has intrinsics.json, else redwood)"),
+    baseline_frames: int = typer.Option(10, "--baseline-frames", help="fp32 baseline frames (0: none)"),
 ):
     """Benchmark integration (encode, fuse, decode) and is_free on depth frames; prints JSON."""
     from nbx_edge.bench import run_bench
 
-    run_bench(data=data, frames=frames, models=models, precision=precision, json_only=json_out)
+    run_bench(data=data, frames=frames, models=models, precision=precision, json_only=json_out, world=world,
+              baseline_frames=baseline_frames)
 
 
 def _setup_logging(level: str) -> None:

@@ -311,3 +311,21 @@ def test_no_torn_state_under_concurrent_queries(nets, sim):
         assert len(idx) >= 2 and min(idx) >= 0  # no answer mixes two frames
         assert idx == sorted(idx)  # and the map only moves forward
     assert e.occupancy(pts)[1].tobytes() == states[-1]
+
+
+def test_bench_json(sim, random_models_dir, tmp_path, capsys):
+    from nbx_edge.bench import run_bench
+    from nbx_edge.dataset import write_redwood_folder
+
+    _, intr, frames = sim
+    write_redwood_folder(tmp_path / "seq", frames[:2], intrinsics=intr)
+    out = run_bench(data=str(tmp_path / "seq"), frames=2, models=random_models_dir, precision="fp32",
+                    json_only=True, baseline_frames=0)
+    import json
+
+    assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(out))
+    for k in ("frames", "voxels_encoded_per_frame", "encode_fps", "decode_voxels_per_s", "overall_fps",
+              "is_free_us_p50", "is_free_us_p99", "bytes_per_voxel", "peak_rss_mb", "loadavg_start",
+              "stage_ms_per_frame"):
+        assert out[k] is not None, k
+    assert out["frames"] == 2 and out["scalar_equals_batch"] and out["voxels_encoded_per_frame"] > 0
