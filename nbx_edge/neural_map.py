@@ -5,8 +5,10 @@ Storage (numpy arrays, usable from numba):
 - per slot (every allocated voxel): ``slot_keys`` int64, ``qstate`` uint8 (what queries see:
   VOXEL_UNKNOWN, VOXEL_FREE, VOXEL_DECODED), ``hit`` bool (its cube held measured points),
   ``dense`` int32 (index into the dense arrays, -1 if never encoded);
-- per dense entry (encoded voxels only): ``latent_sum`` float32 [128,6,6,6] (float32: the parity
-  target needs 1.5e-6 on the sum; float16 would halve 110 KB/voxel at ~1e-3 error), ``count``
+- per dense entry (encoded voxels only): ``latent_sum`` float32 [128,6,6,6] (measured on the golden
+  latents: a float16 sum would halve the 110 KB/voxel but its mean is off by 6e-3 / 2e-2 / 1.6e-1
+  after 3 / 30 / 300 observations, decoded logits by 1e-3 / 3e-3 / 3e-2; 300 is 10 s of
+  hovering at 30 Hz, so float32), ``count``
   int32 (N_v), ``dirty`` bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024,
   rounded up towards occupied: error < 1e-3, 2 bytes per node), ``block_max`` int16 [nb,nb,nb]
   (max of each 5^3 node block) and ``voxel_max`` int16.
