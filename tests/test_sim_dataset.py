@@ -101,3 +101,15 @@ def test_bad_intrinsics_and_stamps(tmp_path):
     (folder / "stamps.txt").write_text("0 0.0 7\n")
     with pytest.raises(ValueError, match="stamps.txt"):
         RedwoodFolder(folder)
+
+
+def test_record_flight_writes_a_readable_folder(tmp_path):
+    from nbx_edge.sim.record import record_flight
+
+    summary = record_flight(tmp_path / "rec", kind="room", seed=0, duration_s=0.25, camera_rate_hz=10.0, progress=False)
+    r = RedwoodFolder(tmp_path / "rec")
+    assert summary["frames"] == len(r) == 3
+    assert r.gt_mesh_path is not None and r.body_poses()[1].shape[1:] == (4, 4)
+    assert [f.stamp_s for f in r] == pytest.approx([0.0, 0.1, 0.2])
+    with pytest.raises(ValueError, match="camera"):
+        record_flight(tmp_path / "x", camera="kinect2", progress=False)

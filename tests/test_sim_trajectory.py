@@ -30,8 +30,10 @@ def test_clearance_height_and_rooms(flown):
     assert scene.in_rooms(p).all()
     assert p[:, 2].min() >= 1.0 - 1e-9 and p[:, 2].max() <= 2.0 + 1e-9
     assert scene.sdf(f.T_world_cam[:, :3, 3]).min() > 0.2
-    # it goes somewhere: covers more than a few metres
+    # it goes somewhere: covers more than a few metres, through doors into other rooms
     assert np.linalg.norm(np.diff(p, axis=0), axis=1).sum() > 8.0
+    visited = {k for k, (lo, hi) in enumerate(scene.rooms) if np.any(np.all((p[:, :2] > lo) & (p[:, :2] < hi), axis=1))}
+    assert len(visited) >= min(2, len(scene.rooms))
 
 
 def test_speeds_accelerations_and_yaw_rates(flown):

@@ -36,6 +36,18 @@ class ThinStructure:
     diameter_m: float
 
 
+@dataclass(frozen=True)
+class Door:
+    """A door opening: floor center [3] in the middle of the wall, unit normal [3] (horizontal,
+    across the wall), width_m, height_m, wall thickness_m."""
+
+    center: np.ndarray
+    normal: np.ndarray
+    width_m: float
+    height_m: float
+    thickness_m: float
+
+
 @dataclass
 class Scene:
     """A union of primitives with its ground truth (see the module docstring for frames)."""
@@ -45,6 +57,7 @@ class Scene:
     labels: list[str]  # [P] what each primitive belongs to ("wall", "table_top", ...)
     thin_structures: list[ThinStructure]
     rooms: list[tuple[np.ndarray, np.ndarray]]  # interior floor rectangles (lo [2], hi [2])
+    doors: list[Door]
     ceiling_height_m: float
     has_ceiling: bool
     seed: int
@@ -89,11 +102,17 @@ class Scene:
         return prim.union_inside(self.kinds, self.params, self.aabbs, self._points(points))
 
     def in_rooms(self, points) -> np.ndarray:
-        """[N] bool: the point's (x, y) is inside one of the rooms' floor rectangles."""
+        """[N] bool: the point's (x, y) is inside one of the rooms' floor rectangles or in a door
+        opening (the indoor space a flight may use)."""
         p = self._points(points)
         inside = np.zeros(len(p), dtype=bool)
         for lo, hi in self.rooms:
             inside |= np.all((p[:, :2] > lo) & (p[:, :2] < hi), axis=1)
+        for d in self.doors:
+            rel = p[:, :2] - d.center[:2]
+            across = np.abs(rel @ d.normal[:2])
+            along = np.abs(rel @ np.array([-d.normal[1], d.normal[0]]))
+            inside |= (across <= d.thickness_m / 2 + 1e-9) & (along < d.width_m / 2) & (p[:, 2] < d.height_m)
         return inside
 
     def sample_free_points(self, n: int, rng: np.random.Generator, clearance_m: float = 0.3, z_range_m=(1.0, 2.0)) -> np.ndarray:
@@ -162,6 +181,7 @@ class _Builder:
         self.labels: list[str] = []
         self.thin: list[ThinStructure] = []
         self.door_zones: list[tuple[np.ndarray, np.ndarray]] = []  # floor rects kept clear (center, half)
+        self.doors: list[Door] = []
 
     def add(self, kp: tuple[int, np.ndarray], label: str) -> int:
         self.kinds.append(kp[0])
@@ -349,6 +369,9 @@ def _wall(b: _Builder, axis: int, along: tuple[float, float], across: tuple[floa
         d0, d1 = dc - dw / 2, dc + dw / 2
         zone_c, zone_h = np.array([dc, mid]), np.array([dw / 2 + 0.15, 0.9])
         b.door_zones.append((zone_c, zone_h) if axis == 0 else (zone_c[::-1], zone_h[::-1]))
+        c3 = np.array([zone_c[0], zone_c[1], 0.0]) if axis == 0 else np.array([zone_c[1], zone_c[0], 0.0])
+        n3 = np.array([0.0, 1.0, 0.0]) if axis == 0 else np.array([1.0, 0.0, 0.0])
+        b.doors.append(Door(c3, n3, float(dw), float(dh), float(across[1] - across[0])))
         if d0 > s:
             pieces.append((s, d0, 0.0, height))
         pieces.append((d0, d1, dh, height))
@@ -567,6 +590,7 @@ def make_scene(seed: int, kind: str = "room", *, ceiling: bool = True, furnish: 
         labels=b.labels,
         thin_structures=b.thin,
         rooms=rooms,
+        doors=b.doors,
         ceiling_height_m=float(H),
         has_ceiling=ceiling,
         seed=int(seed),
@@ -574,4 +598,4 @@ def make_scene(seed: int, kind: str = "room", *, ceiling: bool = True, furnish: 
     )
 
 
-__all__ = ["Scene", "ThinStructure", "SCENE_KINDS", "make_scene", "merge_meshes"]
+__all__ = ["Door", "Scene", "ThinStructure", "SCENE_KINDS", "make_scene", "merge_meshes"]

@@ -5,10 +5,11 @@ z forward). T_world_cam = T_world_body @ T_body_cam with a forward-looking camer
 by camera_pitch_deg. Camera poses come at camera_rate_hz, body poses (what an autopilot would
 stream) at body_rate_hz, both sampled from the same continuous trajectory.
 
-How: a random walk over a roadmap of free points (edges checked against the scene SDF with a
-margin), Gaussian-smoothed, re-checked for clearance, timed with a speed profile limited by
-lateral and longitudinal acceleration (starts and ends in hover), heading along the velocity
-plus a slow yaw sweep, rate-limited; roll and pitch follow the acceleration (thrust along
+How: a roadmap of free points and door passages (edges checked against the scene SDF with a
+margin); shortest routes between random goals, mostly in other rooms, shortcut and
+Gaussian-smoothed, re-checked for clearance, timed with a speed profile limited by
+lateral and longitudinal acceleration (starts and ends in hover), heading towards the path a
+little ahead plus a slow yaw sweep, rate-limited; roll and pitch follow the acceleration (thrust along
 body z), as a multirotor's do.
 """
 
@@ -94,11 +95,27 @@ def _segments_free(scene, a: np.ndarray, b: np.ndarray, clearance_m: float, step
     return np.all(d >= clearance_m, axis=1) & np.all(scene.in_rooms(pts.reshape(-1, 3)).reshape(len(a), m), axis=1)
 
 
+def _door_nodes(scene, rng, clearance_m: float, z_range_m) -> np.ndarray:
+    """Roadmap nodes [K,3] through each passable door: its middle and 0.6 m out on both sides."""
+    out = []
+    for d in scene.doors:
+        z_hi = min(z_range_m[1], d.height_m - clearance_m - 0.05)
+        if z_hi <= z_range_m[0] or d.width_m / 2 <= clearance_m:
+            continue
+        z = rng.uniform(z_range_m[0], z_hi)
+        pts = np.array([d.center + k * 0.6 * d.normal for k in (-1.0, 0.0, 1.0)])
+        pts[:, 2] = z
+        if scene.in_rooms(pts).all() and scene.sdf(pts).min() >= clearance_m:
+            out.append(pts)
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
 def _roadmap(scene, rng, n_nodes: int, clearance_m: float, z_range_m, max_edge_m: float):
-    nodes = scene.sample_free_points(n_nodes, rng, clearance_m, z_range_m)
+    """Free nodes [K,3] (random ones, then door nodes) and neighbour lists of free edges."""
+    nodes = np.concatenate([scene.sample_free_points(n_nodes, rng, clearance_m, z_range_m), _door_nodes(scene, rng, clearance_m, z_range_m)])
     i, j = np.triu_indices(len(nodes), k=1)
     d = np.linalg.norm(nodes[i] - nodes[j], axis=1)
-    keep = (d <= max_edge_m) & (d > 0.3)
+    keep = (d <= max_edge_m) & (d > 0.1)
     i, j = i[keep], j[keep]
     free = np.zeros(len(i), dtype=bool)
     for k in range(0, len(i), 2000):
@@ -110,40 +127,114 @@ def _roadmap(scene, rng, n_nodes: int, clearance_m: float, z_range_m, max_edge_m
     return nodes, nbrs
 
 
-def _random_walk(nodes, nbrs, rng, length_m: float) -> np.ndarray:
-    """Waypoints [K,3] of a walk preferring straight, unvisited continuations."""
-    sizes = np.array([len(n) for n in nbrs])
-    if sizes.max() == 0:
-        raise RuntimeError("roadmap has no free edges")
-    cur = int(rng.choice(np.flatnonzero(sizes >= max(1, np.percentile(sizes, 50)))))
-    path, visits, total = [cur], np.zeros(len(nodes)), 0.0
-    visits[cur] += 1
-    prev_dir = None
-    while total < length_m:
-        cand = np.array(nbrs[cur])
-        if len(cand) == 0:
+def _shortest_path(nodes, nbrs, start: int, goal: int):
+    """Dijkstra over the roadmap: node indices start .. goal, or None when unreachable."""
+    import heapq
+
+    dist = {start: 0.0}
+    prev = {}
+    heap = [(0.0, start)]
+    while heap:
+        d, u = heapq.heappop(heap)
+        if u == goal:
+            path = [u]
+            while u in prev:
+                u = prev[u]
+                path.append(u)
+            return path[::-1]
+        if d > dist[u]:
+            continue
+        for v in nbrs[u]:
+            nd = d + float(np.linalg.norm(nodes[v] - nodes[u]))
+            if nd < dist.get(v, np.inf):
+                dist[v] = nd
+                prev[v] = u
+                heapq.heappush(heap, (nd, v))
+    return None
+
+
+def _shortcut(scene, pts: np.ndarray, clearance_m: float, max_len_m: float = 4.0) -> np.ndarray:
+    """Greedy shortcutting of a free polyline [K,3]: from each kept point jump to the farthest
+    later point reachable by a free straight segment (at most max_len_m long)."""
+    out = [pts[0]]
+    i = 0
+    while i < len(pts) - 1:
+        cand = np.arange(i + 1, len(pts))
+        cand = cand[np.linalg.norm(pts[cand] - pts[i], axis=1) <= max_len_m]
+        ok = _segments_free(scene, np.repeat(pts[i][None], len(cand), 0), pts[cand], clearance_m) if len(cand) else []
+        j = int(cand[np.flatnonzero(ok)[-1]]) if np.any(ok) else i + 1
+        out.append(pts[j])
+        i = j
+    return np.array(out)
+
+
+def _tour(scene, nodes, nbrs, rng, length_m: float, clearance_m: float) -> np.ndarray:
+    """Waypoints [K,3]: shortest roadmap routes between random goals, most of them in another
+    room than the current one, shortcut where a straight segment is free."""
+    room_of = np.full(len(nodes), -1)
+    for r, (lo, hi) in enumerate(scene.rooms):
+        room_of[np.all((nodes[:, :2] > lo) & (nodes[:, :2] < hi), axis=1)] = r
+    degree = np.array([len(n) for n in nbrs])
+    # the largest connected component
+    comp = np.full(len(nodes), -1)
+    for s0 in range(len(nodes)):
+        if comp[s0] >= 0:
+            continue
+        stack, comp[s0] = [s0], s0
+        while stack:
+            u = stack.pop()
+            for v in nbrs[u]:
+                if comp[v] < 0:
+                    comp[v] = s0
+                    stack.append(v)
+    big = np.bincount(comp).argmax()
+    usable = np.flatnonzero((comp == big) & (degree > 0) & (room_of >= 0))
+    if len(usable) < 2:
+        raise RuntimeError("roadmap too small to fly")
+    # goals away from walls, so that the vehicle does not stop (and turn) facing one
+    roomy = usable[scene.sdf(nodes[usable]) >= clearance_m + 0.4]
+    if len(roomy) >= 2:
+        usable = roomy
+    cur = int(rng.choice(usable))
+    way, total = [nodes[cur]], 0.0
+    heading = None
+    for _ in range(200):
+        if total >= length_m:
             break
-        dirs = nodes[cand] - nodes[cur]
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        cos = np.ones(len(cand)) if prev_dir is None else dirs @ prev_dir
-        w = np.exp(2.5 * cos) / (1.0 + 3.0 * visits[cand])
-        w[cos < -0.2] *= 1e-3  # sharp reversals only when nothing else is left
-        nxt = int(rng.choice(cand, p=w / w.sum()))
-        total += float(np.linalg.norm(nodes[nxt] - nodes[cur]))
-        prev_dir = (nodes[nxt] - nodes[cur]) / np.linalg.norm(nodes[nxt] - nodes[cur])
-        cur = nxt
-        visits[cur] += 1
-        path.append(cur)
-    return nodes[path]
+        other = usable[room_of[usable] != room_of[cur]]
+        same = usable[(room_of[usable] == room_of[cur]) & (np.linalg.norm(nodes[usable] - nodes[cur], axis=1) > 1.5)]
+        pool = other if len(other) and (rng.random() < 0.6 or not len(same)) else same
+        if not len(pool):
+            pool = usable[usable != cur]
+        w = np.ones(len(pool))
+        if heading is not None:  # prefer goals ahead: fewer reversals
+            to_goal = nodes[pool, :2] - nodes[cur, :2]
+            w = np.exp(2.0 * (to_goal @ heading) / np.maximum(np.linalg.norm(to_goal, axis=1), 1e-9))
+        goal = int(rng.choice(pool, p=w / w.sum()))
+        route = _shortest_path(nodes, nbrs, cur, goal)
+        if route is None:
+            continue
+        pts = _shortcut(scene, nodes[route], clearance_m)
+        total += float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        last = pts[-1, :2] - pts[-2, :2] if len(pts) > 1 else None
+        if last is not None and np.linalg.norm(last) > 0:
+            heading = last / np.linalg.norm(last)
+        way.extend(pts[1:])
+        cur = goal
+    return np.array(way)
 
 
 def _speed_profile(curve: np.ndarray, step_m: float, speed_mps: float, lat_acc_mps2: float, lon_acc_mps2: float) -> np.ndarray:
-    """Speed [K] along a curve sampled every step_m: curvature- and acceleration-limited,
-    zero at both ends."""
-    t = np.gradient(curve, step_m, axis=0)
-    acc = np.gradient(t, step_m, axis=0)
-    kappa = np.linalg.norm(np.cross(t, acc), axis=1) / np.maximum(np.linalg.norm(t, axis=1) ** 3, 1e-9)
+    """Speed [K] along a curve sampled every step_m (arc length): limited by the curvature
+    (turning angle per length) and the longitudinal acceleration, zero at both ends and at
+    reversals (turns sharper than 100 deg over two samples)."""
+    t = np.diff(curve, axis=0)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    cos = np.clip(np.einsum("ij,ij->i", t[:-1], t[1:]), -1.0, 1.0)
+    angle = np.concatenate([[0.0], np.arccos(cos), [0.0]])  # turning at each interior sample
+    kappa = angle / step_m
     v = np.minimum(speed_mps, np.sqrt(lat_acc_mps2 / np.maximum(kappa, 1e-9)))
+    v[angle > np.radians(100.0)] = 0.0
     v[0] = v[-1] = 0.0
     for k in range(1, len(v)):  # forward pass: v^2 <= v_prev^2 + 2 a ds
         v[k] = min(v[k], math.sqrt(v[k - 1] ** 2 + 2 * lon_acc_mps2 * step_m))
@@ -180,6 +271,7 @@ def make_flight(
     clearance_m: float = 0.3,
     height_range_m: tuple[float, float] = (1.0, 2.0),
     yaw_rate_max_dps: float = 45.0,
+    look_ahead_m: float = 1.5,
     yaw_sweep_deg: float = 25.0,
     yaw_sweep_period_s: float = 8.0,
     camera_pitch_deg: float = 10.0,
@@ -192,8 +284,8 @@ def make_flight(
     """A collision-free flight of duration_s through the scene's rooms, identical per seed.
 
     Cruise speed speed_mps (slower in turns; hover at both ends), the body always at least
-    clearance_m from any solid and within height_range_m, heading along the velocity plus a
-    +-yaw_sweep_deg sweep, yaw rate at most yaw_rate_max_dps. Camera frames start
+    clearance_m from any solid and within height_range_m, heading towards the path look_ahead_m
+    ahead plus a +-yaw_sweep_deg sweep, yaw rate at most yaw_rate_max_dps. Camera frames start
     camera_time_offset_s after the first body sample.
     """
     if not 0.0 < speed_mps <= 5.0:
@@ -208,12 +300,15 @@ def make_flight(
     nodes, nbrs = _roadmap(scene, rng, 250, clearance_m + margin_m, height_range_m, 2.5)
     need = speed_mps * duration_s * 1.3 + 2.0
     for _ in range(max_tries):
-        way = _random_walk(nodes, nbrs, rng, need)
+        way = _tour(scene, nodes, nbrs, rng, need, clearance_m + margin_m)
         poly = _resample_polyline(way, step_m)
         if len(poly) < 10:
             continue
-        curve = _gauss_smooth(poly, 0.25 / step_m)
+        curve = _gauss_smooth(poly, 0.2 / step_m)
         curve[:, 2] = np.clip(curve[:, 2], *height_range_m)
+        curve = _resample_polyline(curve, step_m)  # smoothing bunches samples up in turns
+        if len(curve) < 10:
+            continue
         if scene.sdf(curve).min() < clearance_m:
             continue
         t_curve = _timing(curve, step_m, speed_mps, lateral_acc_mps2, longitudinal_acc_mps2)
@@ -236,10 +331,13 @@ def make_flight(
         acc = _gauss_smooth(np.gradient(vel, dt, axis=0), 0.05 / dt)
         if scene.sdf(pos[::10]).min() < clearance_m:
             continue
-        # heading along the horizontal velocity (held while hovering), plus a slow sweep
-        speed_xy = np.linalg.norm(vel[:, :2], axis=1)
-        heading = np.arctan2(vel[:, 1], vel[:, 0])
-        moving = speed_xy > 0.05
+        # heading towards the path look_ahead_m ahead (held near the end), plus a slow sweep
+        ahead = np.minimum(np.round(s_idx + look_ahead_m / step_m).astype(int), len(curve) - 1)
+        to_ahead = curve[ahead, :2] - pos[:, :2]
+        heading = np.arctan2(to_ahead[:, 1], to_ahead[:, 0])
+        moving = np.linalg.norm(to_ahead, axis=1) > 0.3
+        if not moving.any():
+            continue
         first = int(np.argmax(moving))
         heading[:first] = heading[first]
         for k in range(first + 1, len(t)):

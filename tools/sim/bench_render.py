@@ -4,7 +4,9 @@
 
 Renders frames along a simulated flight (after a warm-up that compiles the numba kernels) and
 reports per-frame times: exact ray casting (render_exact), full sensor model (render), and, as
-the same-run baseline, ray casting without tile culling (one tile for the whole image).
+the same-run baseline, ray casting without tile culling (one tile for the whole image). Wall
+times use all numba threads; "cpu_1thread" repeats with one numba thread and reports process
+CPU time, which other jobs on a busy machine inflate much less than wall time.
 """
 
 from __future__ import annotations
@@ -18,12 +20,12 @@ import time
 import numpy as np
 
 
-def _times_ms(fn, poses):
+def _times_ms(fn, poses, clock=time.perf_counter):
     out = []
     for T in poses:
-        t0 = time.perf_counter()
+        t0 = clock()
         fn(T)
-        out.append((time.perf_counter() - t0) * 1e3)
+        out.append((clock() - t0) * 1e3)
     return np.array(out)
 
 
@@ -54,6 +56,12 @@ def main():
     exact = _times_ms(lambda T: cam.render_exact(scene, T), poses)
     full = _times_ms(lambda T: cam.render(scene, T), poses)
     base = _times_ms(lambda T: flat.render_exact(scene, T), poses)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    cpu_exact = _times_ms(lambda T: cam.render_exact(scene, T), poses, time.process_time)
+    cpu_full = _times_ms(lambda T: cam.render(scene, T), poses, time.process_time)
+    cpu_base = _times_ms(lambda T: flat.render_exact(scene, T), poses, time.process_time)
+    numba.set_num_threads(threads)
     valid = float(np.mean([(cam.render(scene, T) > 0).mean() for T in poses[:5]]))
     K = cam.intrinsics
     print(
@@ -68,8 +76,9 @@ def main():
                 "render": _stats(full),
                 "baseline_no_tiles_render_exact": _stats(base),
                 "speedup_vs_baseline": round(float(np.median(base) / np.median(exact)), 2),
+                "cpu_1thread": {"render_exact": _stats(cpu_exact), "render": _stats(cpu_full), "baseline_no_tiles_render_exact": _stats(cpu_base)},
                 "valid_pixel_fraction": round(valid, 3),
-                "numba_threads": numba.get_num_threads(),
+                "numba_threads": threads,
                 "cpu_count": os.cpu_count(),
                 "load_avg_1min": round(os.getloadavg()[0], 2),
                 "machine": platform.processor() or platform.machine(),

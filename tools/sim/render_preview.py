@@ -42,7 +42,7 @@ def main():
     ap.add_argument("--kind", default="apartment")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="docs")
-    ap.add_argument("--frame", type=int, default=-1, help="camera frame to render (default: the one with the widest depth spread)")
+    ap.add_argument("--frame", type=int, default=-1, help="camera frame to render (default: the widest depth spread among views with few holes)")
     args = ap.parse_args()
 
     import matplotlib
@@ -69,7 +69,8 @@ def main():
     cam = DepthCamera(seed=args.seed)
     if args.frame < 0:
         cand = range(0, len(flight.T_world_cam), 15)
-        spread = [np.ptp(np.percentile(d[d > 0], [5, 95])) for d in (cam.render_exact(scene, flight.T_world_cam[i]) for i in cand)]
+        views = (cam.render_exact(scene, flight.T_world_cam[i]) for i in cand)
+        spread = [np.ptp(np.percentile(d[d > 0], [5, 95])) if ((d > 0) & (d < cam.depth_max_m)).mean() > 0.97 else 0.0 for d in views]
         args.frame = list(cand)[int(np.argmax(spread))]
     c = flight.T_world_cam[args.frame]
     ax.plot(*c[:2, 3], "wo", ms=5)
