@@ -54,8 +54,55 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
                               dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
         model = onnx.load(str(path))
         del model.graph.value_info[:]      # the tracer's intermediate shapes are partly wrong (scatter targets)
+        _rows_scatter(model.graph)
         onnx.checker.check_model(model)
         onnx.save(model, str(path))
+
+
+def _rows_scatter(graph) -> None:
+    """Rewrite the tracer's row scatters `ScatterElements(data, expand(index[:, None]), src)` (each
+    wrapped in Ifs for an empty index) as `ScatterND(data, index[:, None], src)` with the same
+    reduction: one 32-float row per point instead of 32 element-wise updates (~10x faster in ORT)."""
+    from onnx import helper
+
+    nodes = list(graph.node)
+    producer = {o: n for n in nodes for o in n.output}
+
+    def refs(n):
+        out = set(n.input)
+        for a in n.attribute:
+            if a.type == a.GRAPH:
+                for m in a.g.node:
+                    out |= refs(m)
+        return out
+
+    drop, new = set(), {}
+    for n in nodes:
+        if n.op_type != "ScatterElements":
+            continue
+        ins = list(n.input)
+        out_name = n.output[0]
+        wrap = producer.get(ins[0])
+        if wrap is not None and wrap.op_type == "If":        # inputs routed through If(else: Identity)
+            else_g = next(a.g for a in wrap.attribute if a.name == "else_branch")
+            ins = [m.input[0] for m in else_g.node]
+            unwrap = next(m for m in nodes if m.op_type == "If" and out_name in refs(m) and m is not wrap)
+            drop |= {id(wrap), id(unwrap)}
+            out_name = unwrap.output[0]
+        expand = producer[ins[1]]
+        assert expand.op_type == "Expand", expand.op_type
+        reduction = next(a.s.decode() for a in n.attribute if a.name == "reduction")
+        new[id(n)] = helper.make_node("ScatterND", [ins[0], expand.input[0], ins[2]], [out_name],
+                                      reduction=reduction, name=n.name + "_rows")
+    kept = [new.get(id(n), n) for n in nodes if id(n) not in drop]
+    needed = {o.name for o in graph.output}                  # dead-code elimination, back to front
+    live = []
+    for n in reversed(kept):
+        if any(o in needed for o in n.output):
+            live.append(n)
+            needed |= refs(n)
+    del graph.node[:]
+    graph.node.extend(reversed(live))
 
 
 def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> dict:
