@@ -30,15 +30,9 @@ OCCUPIED = np.uint8(2)
 STATE_NAMES = {0: "unknown", 1: "free", 2: "occupied"}
 
 
-@njit(cache=True, nogil=True)
-def node_state(maps, g0, g1, g2, n, thr_q):
-    """(state, logit) of global node (g0, g1, g2); logit is NaN if unknown, -inf in a free voxel.
-
-    thr_q: the quantized threshold (neural_map.quantized_threshold of logit(tau_occ)).
-    """
+@njit(cache=True, nogil=True, inline="always")
+def _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q):
     table_keys, table_slots, qstate, dense, logits, block_max, voxel_max = maps
-    v0, v1, v2 = g0 // n, g1 // n, g2 // n
-    s = hash_lookup(table_keys, table_slots, pack_key(v0, v1, v2))
     if s < 0:
         return UNKNOWN, np.nan
     q = qstate[s]
@@ -46,11 +40,22 @@ def node_state(maps, g0, g1, g2, n, thr_q):
         return FREE, -np.inf
     if q != VOXEL_DECODED:
         return UNKNOWN, np.nan
-    q = logits[dense[s], g0 - v0 * n, g1 - v1 * n, g2 - v2 * n]
-    lg = np.float64(q) / LOGIT_SCALE
-    if q < thr_q:
+    lq = logits[dense[s], g0 - v0 * n, g1 - v1 * n, g2 - v2 * n]
+    lg = np.float64(lq) / LOGIT_SCALE
+    if lq < thr_q:
         return FREE, lg
     return OCCUPIED, lg
+
+
+@njit(cache=True, nogil=True)
+def node_state(maps, g0, g1, g2, n, thr_q):
+    """(state, logit) of global node (g0, g1, g2); logit is NaN if unknown, -inf in a free voxel.
+
+    thr_q: the quantized threshold (neural_map.quantized_threshold of logit(tau_occ)).
+    """
+    v0, v1, v2 = g0 // n, g1 // n, g2 // n
+    s = hash_lookup(maps[0], maps[1], pack_key(v0, v1, v2))
+    return _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q)
 
 
 @njit(cache=True, nogil=True)
@@ -59,11 +64,18 @@ def occupancy_batch(maps, points, origin, spacing, n, thr_q):
     N = points.shape[0]
     prob = np.empty(N, np.float32)
     state = np.empty(N, np.uint8)
+    last_key = np.int64(-1)
+    s = -1
     for i in range(N):
         g0 = np.int64(np.floor((points[i, 0] - origin[0]) / spacing + 0.5))
         g1 = np.int64(np.floor((points[i, 1] - origin[1]) / spacing + 0.5))
         g2 = np.int64(np.floor((points[i, 2] - origin[2]) / spacing + 0.5))
-        st, lg = node_state(maps, g0, g1, g2, n, thr_q)
+        v0, v1, v2 = g0 // n, g1 // n, g2 // n
+        key = pack_key(v0, v1, v2)
+        if key != last_key:  # consecutive points mostly share a voxel
+            s = hash_lookup(maps[0], maps[1], key)
+            last_key = key
+        st, lg = _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q)
         state[i] = st
         if st == UNKNOWN:
             prob[i] = np.nan
@@ -226,12 +238,19 @@ def ray_ranges(maps, ray_origin, directions, max_range, step, origin, spacing, n
     for r in range(K):
         rng[r] = max_range
         st[r] = FREE
+        last_key = np.int64(-1)
+        slot = -1
         for i in range(n_steps + 1):
             dist = min(i * step, max_range)
             g0 = np.int64(np.floor((ray_origin[0] + dist * directions[r, 0] - origin[0]) / spacing + 0.5))
             g1 = np.int64(np.floor((ray_origin[1] + dist * directions[r, 1] - origin[1]) / spacing + 0.5))
             g2 = np.int64(np.floor((ray_origin[2] + dist * directions[r, 2] - origin[2]) / spacing + 0.5))
-            s, lg = node_state(maps, g0, g1, g2, n, thr_q)
+            v0, v1, v2 = g0 // n, g1 // n, g2 // n
+            key = pack_key(v0, v1, v2)
+            if key != last_key:
+                slot = hash_lookup(maps[0], maps[1], key)
+                last_key = key
+            s, lg = _slot_state(maps, slot, g0, g1, g2, v0, v1, v2, n, thr_q)
             if s != FREE:
                 rng[r] = dist
                 st[r] = s
