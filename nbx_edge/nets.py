@@ -215,13 +215,22 @@ class Nets:
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
-             spinning: bool = False, verify: bool = True) -> "Nets":
+             spinning: bool = False, optimization: str = "all", verify: bool = True) -> "Nets":
         """Open `model_dir` (default: `default_model_dir()`), verify the manifest hashes, create and
-        warm up the sessions. precision: "int8" (static QDQ) or "fp32"."""
+        warm up the sessions. precision: "int8" (static QDQ) or "fp32"; threads: ORT intra-op threads;
+        spinning: let idle ORT threads spin (lower latency, burns CPU); optimization: ORT graph
+        optimisation level "basic" | "extended" | "all"."""
         import onnxruntime as ort
 
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        levels = {"basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+                  "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+                  "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
+        if optimization not in levels:
+            raise ValueError(f"optimization must be one of {tuple(levels)}, got {optimization!r}")
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
         model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
         manifest = read_manifest(model_dir)
         files = manifest["graphs"][precision]
@@ -230,7 +239,7 @@ class Nets:
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.graph_optimization_level = levels[optimization]
         so.log_severity_level = 3
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         sessions = {g: ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])

@@ -1,6 +1,7 @@
 """Per-crop encode / decode milliseconds: torch fp32 vs ORT fp32 vs ORT INT8, same run, JSON on stdout.
 
     python tools/export/bench_models.py [--models DIR] [--backbone CKPT --fusion CKPT] [--repeats 5]
+                                        [--threads 2] [--sweep]
 
 encode = encoder on all crops of one real frame (batched, as the runtime does); decode = fusion +
 decoder + 25^3 grid queries of the same crops. Figures are per crop: median over repeats / crops.
@@ -67,8 +68,25 @@ def bench_frame(fc, torch_nets, ort_nets: dict, repeats: int) -> dict:
     return res
 
 
+def sweep_session_options(fc, models: Path, repeats: int) -> list[dict]:
+    """ORT INT8 encode/decode per crop under threads x spinning x graph optimisation level."""
+    rows = []
+    for threads in (1, 2):
+        for spinning in (False, True):
+            for optimization in ("basic", "all"):
+                nets = rt.Nets.load(models, "int8", threads=threads, spinning=spinning, optimization=optimization)
+                b = len(fc.crop_lo)
+                lat = nets.encode(fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi)
+                rows.append({"threads": threads, "spinning": spinning, "optimization": optimization,
+                             "encode_ms": _median_ms(lambda: nets.encode(fc.points, fc.crop_index, fc.crop_lo,
+                                                                         fc.crop_hi), repeats) / b,
+                             "decode_ms": _median_ms(lambda: nets.decode_grid(nets.fuse(lat), fc.crop_lo,
+                                                                              fc.crop_hi, fc.voxel_lo), repeats) / b})
+    return rows
+
+
 def main(models: Path | None = None, backbone: Path | None = None, fusion: Path | None = None,
-         repeats: int = 5, threads: int = 2, frame_id: int = 0) -> dict:
+         repeats: int = 5, threads: int = 2, frame_id: int = 0, sweep: bool = False) -> dict:
     import torch
 
     from tools.export import nets_torch as nt
@@ -103,6 +121,8 @@ def main(models: Path | None = None, backbone: Path | None = None, fusion: Path 
                (tt["encode_ms"] + tt["decode_ms"]) / (t8["encode_ms"] + t8["decode_ms"]),
            "speedup_fp32_vs_torch_encode_plus_decode":
                (tt["encode_ms"] + tt["decode_ms"]) / (res["ort_fp32"]["encode_ms"] + res["ort_fp32"]["decode_ms"])}
+    if sweep:
+        out["ort_int8_session_options"] = sweep_session_options(fc, models, repeats)
     if tmp is not None:
         tmp.cleanup()
     return out
@@ -117,11 +137,12 @@ def _cli():
     def run(models: Path = typer.Option(None, help="exported model folder (default: export a random one)"),
             backbone: Path = typer.Option(None, help="backbone checkpoint for the torch baseline"),
             fusion: Path = typer.Option(None, help="fusion checkpoint for the torch baseline"),
-            repeats: int = typer.Option(5), threads: int = typer.Option(2), frame_id: int = typer.Option(0)):
+            repeats: int = typer.Option(5), threads: int = typer.Option(2), frame_id: int = typer.Option(0),
+            sweep: bool = typer.Option(False, help="also sweep ORT session options (INT8)")):
         """Benchmark the nets; prints JSON."""
         if (backbone is None) != (fusion is None):
             raise typer.BadParameter("give both --backbone and --fusion, or neither")
-        print(json.dumps(main(models, backbone, fusion, repeats, threads, frame_id), indent=2))
+        print(json.dumps(main(models, backbone, fusion, repeats, threads, frame_id, sweep), indent=2))
 
     app()
 

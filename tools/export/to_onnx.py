@@ -8,8 +8,10 @@ crops built from depth frames), and `manifest.json` (see nbx_edge/nets.py for th
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
+import logging
 import sys
 import tempfile
 import warnings
@@ -172,13 +174,25 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int 
     return feeds
 
 
+@contextlib.contextmanager
+def _quiet_root_logger():
+    """The quantizer logs a 'consider pre-processing' warning per graph on the root logger."""
+    logger = logging.getLogger()
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     ort.set_default_logger_severity(3)     # calibration sessions warn about the tracer's scatter shapes
     for g in (g for g in rt.GRAPHS if QUANT_OPS[g]):
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory() as tmp, _quiet_root_logger():
             quantize_static(str(out_dir / f"{g}.onnx"), str(out_dir / f"{g}.int8.onnx"),
                             _Reader(feeds[g], f"calibrating {g}", progress),
                             quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
