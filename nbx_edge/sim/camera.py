@@ -231,12 +231,28 @@ def _ray_t(kind, co, dx, dy, dd):
     return best
 
 
+@njit(cache=True, inline="always", fastmath=_FAST)
+def _cos_incidence(kind, co, p, t, dx, dy, dd):
+    """|cos| of the angle between the ray (dx, dy, 1) and the surface normal at its hit t."""
+    if kind == BOX:
+        best_q = -np.inf
+        best_ld = 0.0
+        for a in range(3):
+            ld = co[3 * a] * dx + co[3 * a + 1] * dy + co[3 * a + 2]
+            q = abs(co[9 + a] + t * ld) - co[12 + a]
+            if q > best_q:
+                best_q = q
+                best_ld = ld
+        return abs(best_ld) / math.sqrt(dd)
+    nx, ny, nz = prim_normal(kind, p, t * dx, t * dy, t)
+    return abs(nx * dx + ny * dy + nz) / math.sqrt(dd)
+
+
 @njit(cache=True, parallel=True, fastmath=_FAST)
-def _cast(kinds, params_cam, near, start, items, fx, fy, cx, cy, W, H, tile):
-    """Depth z [H,W] float32 (0 = miss) and |cos incidence| [H,W] float32 per pixel."""
-    co = _ray_coefficients(kinds, params_cam)
+def _cast(kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile):
+    """Depth z [H,W] float32 (0 = miss) and the index [H,W] int32 of the primitive hit (-1)."""
     depth = np.zeros((H, W), dtype=np.float32)
-    cos_inc = np.zeros((H, W), dtype=np.float32)
+    hit = np.full((H, W), -1, dtype=np.int32)
     tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
     for k in prange(tw * th):
         ty, tx = k // tw, k % tw
@@ -259,10 +275,25 @@ def _cast(kinds, params_cam, near, start, items, fx, fy, cx, cy, W, H, tile):
                         best = t
                         best_j = j
                 if best_j >= 0:
-                    nx, ny, nz = prim_normal(kinds[best_j], params_cam[best_j], best * dx, best * dy, best)
                     depth[v, u] = best
-                    cos_inc[v, u] = abs(nx * dx + ny * dy + nz) / math.sqrt(dd)
-    return depth, cos_inc
+                    hit[v, u] = best_j
+    return depth, hit
+
+
+@njit(cache=True, parallel=True, fastmath=_FAST)
+def _incidence(kinds, co, params_cam, depth, hit, fx, fy, cx, cy):
+    """|cos incidence| [H,W] float32 of each pixel's ray at its hit (0 where none)."""
+    H, W = depth.shape
+    out = np.zeros((H, W), dtype=np.float32)
+    for v in prange(H):
+        dy = (v - cy) / fy
+        for u in range(W):
+            j = hit[v, u]
+            if j < 0:
+                continue
+            dx = (u - cx) / fx
+            out[v, u] = _cos_incidence(kinds[j], co[j], params_cam[j], np.float64(depth[v, u]), dx, dy, dx * dx + dy * dy + 1.0)
+    return out
 
 
 @njit(cache=True, parallel=True)
@@ -343,7 +374,8 @@ class DepthCamera:
         self.seed = int(seed)
         self._rng = np.random.default_rng(seed)
 
-    def _cast(self, scene, T_world_cam):
+    def _cast(self, scene, T_world_cam, with_cos: bool):
+        """(depth [H,W] float32 m, |cos incidence| [H,W] float32 or None)."""
         T = np.asarray(T_world_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
@@ -354,16 +386,20 @@ class DepthCamera:
         pc, oc = _to_camera(scene.kinds, scene.params, scene.obbs, R, t)
         rect, near = _screen_bounds(oc, _BOX_CORNERS, _BOX_EDGES, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
         start, items = _bin_tiles(rect, near, K.width, K.height, self.tile_px)
-        return _cast(scene.kinds, pc, near, start, items, K.fx, K.fy, K.cx, K.cy, K.width, K.height, self.tile_px)
+        co = _ray_coefficients(scene.kinds, pc)
+        depth, hit = _cast(scene.kinds, co, near, start, items, K.fx, K.fy, K.cx, K.cy, K.width, K.height, self.tile_px)
+        if not with_cos:
+            return depth, None
+        return depth, _incidence(scene.kinds, co, pc, depth, hit, K.fx, K.fy, K.cx, K.cy)
 
     def render_exact(self, scene, T_world_cam) -> np.ndarray:
         """Exact depth z [H,W] float32 in metres (0 = no surface), no sensor model or range limits."""
-        return self._cast(scene, T_world_cam)[0]
+        return self._cast(scene, T_world_cam, with_cos=False)[0]
 
     def render(self, scene, T_world_cam, rng: np.random.Generator | None = None) -> np.ndarray:
         """Sensor depth [H,W] uint16 in mm (0 = no return). rng: noise source (default: the
         camera's own stream, so a camera built with the same seed repeats the same frames)."""
-        depth, cos_inc = self._cast(scene, T_world_cam)
+        depth, cos_inc = self._cast(scene, T_world_cam, with_cos=True)
         rng = rng if rng is not None else self._rng
         normal = rng.standard_normal(depth.shape, dtype=np.float32)
         uniform = rng.random(depth.shape, dtype=np.float32)
