@@ -241,7 +241,7 @@ class Runner:
             return frame.T_map_cam, None
         from nbx_edge.mavlink import pose_buffer as pb
 
-        q = self.link.buffer.query(frame.stamp_s)
+        q = self.link.pose_at(frame.stamp_s)
         if q.ok:
             return self._T_map_ned() @ q.T_ned_frd @ self.T_body_cam, None
         if q.reason in (pb.NOT_YET, pb.NO_POSE) and now - frame.stamp_s < self.cfg.run.pose_wait_s and not self.link.ended:

@@ -32,7 +32,10 @@ def test_demo_end_to_end(tmp_path, random_models_dir):
     assert isinstance(s["false_free"], int) and isinstance(s["false_blocked"], int)
     # The run path's camera poses (ODOMETRY -> TIMESYNC -> interpolation -> mount) match the truth.
     assert s["camera_pose_error"]["frames"] == s["frames"]
-    assert s["camera_pose_error"]["max_translation_m"] < 0.005 and s["camera_pose_error"]["max_rotation_deg"] < 0.2
+    # Good to half the best TIMESYNC round trip at the flight's speed (<= 1 m/s), plus interpolation.
+    half_rtt_s = s["run"]["mavlink"]["timesync_rtt_ms"] / 2e3
+    assert s["camera_pose_error"]["max_translation_m"] < 0.005 + 1.0 * half_rtt_s
+    assert s["camera_pose_error"]["max_rotation_deg"] < 0.2 + 60.0 * half_rtt_s  # yaw rate <= 45 deg/s
     ap = s["autopilot"]
     assert ap["all_mavlink2"] and ap["heartbeat_seen"]["component"] == 196
     assert ap["obstacle_distance"] > 0 and ap["message_interval_requests"] >= 1

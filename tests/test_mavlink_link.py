@@ -27,9 +27,11 @@ def test_expand_connection():
     assert mavlink().WIRE_PROTOCOL_VERSION == "2.0"
 
 
-def _check_pose_matches(link, traj, t0, tol_m=0.02):
-    t = link.buffer.latest_stamp - 0.1
-    q = link.buffer.query(t)
+def _check_pose_matches(link, traj, t0, tol_m=0.01):
+    # The clock mapping is good to half the best TIMESYNC round trip; the vehicle moves <= 1.2 m/s.
+    tol_m += 1.2 * (link.timesync.rtt_s or 0.0) / 2
+    t = link.latest_pose_stamp - 0.1
+    q = link.pose_at(t)
     assert q.ok, q.reason
     p_exp, q_exp = expected_pose(traj, t0, t)
     assert np.linalg.norm(q.position_ned - p_exp) < tol_m
@@ -44,11 +46,12 @@ def test_streams_requested_decoded_and_time_synced(tmp_path, style, messages):
         assert v.autopilot == style and v.system_id == 1
         assert set(link.decoder.received) == messages  # only what this autopilot was asked for
         assert link.stats.acks[0] >= len(messages)  # MAV_RESULT_ACCEPTED
-        # Autopilot boot clock is 7.25 s ahead of the flight clock: TIMESYNC must have found it.
-        assert abs(link.timesync.offset_s - (7.25 - t0)) < 0.01
+        # Autopilot boot clock is 7.25 s ahead of the flight clock: TIMESYNC must have found it,
+        # to within half the best round trip (the bound of the method).
+        assert abs(link.timesync.offset_s - (7.25 - t0)) <= link.timesync.rtt_s / 2 + 1e-3
         _check_pose_matches(link, traj, t0)
         # Never extrapolate: after the newest sample there is no pose.
-        assert link.buffer.query(link.buffer.latest_stamp + 0.05).reason == pb.NOT_YET
+        assert link.pose_at(link.latest_pose_stamp + 0.05).reason == pb.NOT_YET
         poll_until(link, lambda: False, 1.2)  # let a heartbeat and the record file happen
         rec = read_record(record)
     hb = rec["heartbeat"]
@@ -73,22 +76,23 @@ def test_rerequests_streams_that_stop(tmp_path):
 def test_odometry_reset_counter_is_a_discontinuity(tmp_path):
     with fake_autopilot(tmp_path, "px4", extra=("--reset-at", "1.0")) as (link, t0, record, traj):
         assert poll_until(link, lambda: link.decoder.discontinuities >= 1, 10.0)
-        assert poll_until(link, lambda: link.buffer.latest_stamp > t0 + 1.5, 5.0)
+        assert poll_until(link, lambda: link.latest_pose_stamp > t0 + 1.5, 5.0)
         # A frame stamped at the reset has no pose: the brackets straddle it.
         ts = [t0 + 1.0 + k * 0.002 for k in range(-20, 21)]
-        reasons = {link.buffer.query(t).reason for t in ts}
+        reasons = {link.pose_at(t).reason for t in ts}
         assert pb.DISCONTINUITY in reasons
-        q = link.buffer.query(t0 + 1.3)
+        q = link.pose_at(t0 + 1.3)
         p_exp, _ = expected_pose(traj, t0, t0 + 1.3)
-        assert q.ok and np.linalg.norm(q.position_ned - (p_exp + [5.0, 0, 0])) < 0.02  # the jumped estimate
+        tol = 0.01 + 1.2 * (link.timesync.rtt_s or 0.0) / 2
+        assert q.ok and np.linalg.norm(q.position_ned - (p_exp + [5.0, 0, 0])) < tol  # the jumped estimate
 
 
 def test_autopilot_reboot_resyncs_clock(tmp_path):
     with fake_autopilot(tmp_path, "ardupilot", extra=("--reboot-at", "1.0")) as (link, t0, record, traj):
         assert poll_until(link, lambda: link.decoder.discontinuities >= 1, 10.0)
-        assert poll_until(link, lambda: link.buffer.latest_stamp > t0 + 2.0 and link.timesync.synced, 5.0)
+        assert poll_until(link, lambda: link.latest_pose_stamp > t0 + 2.0 and link.timesync.synced, 5.0)
         # After the reboot the boot clock restarted at 0: offset = -(reboot time on our clock).
-        assert abs(link.timesync.offset_s + (t0 + 1.0)) < 0.05
+        assert abs(link.timesync.offset_s + (t0 + 1.0)) <= link.timesync.rtt_s / 2 + 1e-3
         _check_pose_matches(link, traj, t0)
 
 

@@ -60,8 +60,8 @@ def test_buffer_separate_streams_and_pruning():
 def test_timesync_round_trip_and_one_way_bound():
     ts = TimeSync()
     assert ts.offset_s is None
-    ts.observe(remote_s=105.0, local_receive_s=1000.0)  # offset >= -895 - latency
-    assert ts.offset_s == pytest.approx(-895.0)
+    ts.observe(remote_s=104.8, local_receive_s=1000.0)  # offset >= -895.2 (the link only adds latency)
+    assert ts.offset_s == pytest.approx(-895.2)
     # Round trips: remote = local - 895.1; the smallest RTT sample wins.
     for rtt in (0.010, 0.002, 0.030):
         send = 2000.0
@@ -72,6 +72,11 @@ def test_timesync_round_trip_and_one_way_bound():
     assert ts.offset_s == pytest.approx(-895.1, abs=1e-6)
     assert ts.to_local(ts.to_remote(5.0)) == pytest.approx(5.0)
     assert not ts.add_round_trip(0, int(10e9), int(5e9))  # negative round trip: rejected
+    # After a reboot (reset, new one-way bound), a late answer stamped by the old clock is refused.
+    ts.reset()
+    ts.observe(remote_s=3.0, local_receive_s=2001.0)  # new boot clock: offset ~ -1998
+    assert not ts.add_round_trip(int((2001.0 - 895.1) * 1e9), int(2001.0 * 1e9), int(2001.001 * 1e9))
+    assert not ts.synced and ts.offset_s == pytest.approx(-1998.0)
 
 
 def _odom(t_us, x, reset=0, frame=None, q=None):
@@ -94,8 +99,8 @@ def test_decoder_frames_resets_and_sources():
     assert d.rejected["odometry_frame"] == 1
     d.feed(_odom(1_060_000, 9.0, reset=1), 50.06)
     assert d.discontinuities == 1
-    assert b.query(50.05).reason == pb.DISCONTINUITY
-    assert b.query(50.01).ok
+    assert b.query(1.05).reason == pb.DISCONTINUITY  # the buffer keeps the autopilot's clock
+    assert b.query(1.01).ok
     d.feed(_odom(1_060_000, 9.0, reset=1), 50.07)  # duplicate stamp
     assert d.rejected["out_of_order"] == 1
     # A message from another component (e.g. a companion's own VISION estimate) is ignored.

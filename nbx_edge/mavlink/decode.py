@@ -3,9 +3,10 @@
 PX4: ODOMETRY (frame_id MAV_FRAME_LOCAL_NED or LOCAL_FRD, child_frame_id MAV_FRAME_BODY_FRD;
 a change of reset_counter is a discontinuity). ArduPilot: LOCAL_POSITION_NED +
 ATTITUDE_QUATERNION, with ATTITUDE (Euler angles) as fallback when no quaternion arrives.
-ODOMETRY wins when both kinds arrive. Stamps (time_usec / time_boot_ms, autopilot clock) are
-mapped to ours with :class:`TimeSync`; a stamp going back by more than ``reboot_s`` is a
-reboot (new epoch, time sync reset). Only messages from the vehicle's autopilot are used.
+ODOMETRY wins when both kinds arrive. The buffer keeps the autopilot's own stamps (time_usec /
+time_boot_ms, seconds): they are monotonic per stream, and the link maps a frame's stamp to that
+clock at query time with the best :class:`TimeSync` estimate so far. A stamp going back by more
+than ``reboot_s`` is a reboot (new epoch, time sync reset). Only the autopilot's messages are used.
 """
 
 from __future__ import annotations
@@ -26,13 +27,15 @@ AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1
 
 @dataclass(frozen=True)
 class PoseEvent:
-    """One decoded pose (for ``nbx-edge poses``): our-clock stamp, NED position, FRD->NED quaternion."""
+    """One decoded pose (for ``nbx-edge poses``): stamp on our clock (mapped when decoded; the
+    autopilot's in ``remote_s``), NED position, FRD->NED quaternion."""
 
     stamp_s: float
     position_ned: np.ndarray
     quaternion: np.ndarray
     source: str
     epoch: int
+    remote_s: float = 0.0
 
 
 def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -106,7 +109,8 @@ class PoseDecoder:
         return src == (self.vehicle.system_id, self.vehicle.component_id)
 
     # -- time ---------------------------------------------------------------------------------
-    def _to_local(self, name: str, remote_s: float, receive_s: float) -> float | None:
+    def _stamp(self, name: str, remote_s: float, receive_s: float) -> float | None:
+        """remote_s if usable (updates reboot detection and the time sync); None if out of order."""
         last = self._last_remote.get(name)
         if last is not None and remote_s < last - self.reboot_s:
             self._discontinuity()
@@ -117,7 +121,10 @@ class PoseDecoder:
             return None
         self._last_remote[name] = remote_s
         self.timesync.observe(remote_s, receive_s)
-        return self.timesync.to_local(remote_s)
+        return remote_s
+
+    def _event(self, t: float, p, q, source: str) -> PoseEvent:
+        return PoseEvent(self.timesync.to_local(t), p, q, source, self.epoch, t)
 
     def _discontinuity(self) -> None:
         self.epoch += 1
@@ -168,32 +175,32 @@ class PoseDecoder:
         if self._reset_counter is not None and msg.reset_counter != self._reset_counter:
             self._discontinuity()
         self._reset_counter = msg.reset_counter
-        t = self._to_local("ODOMETRY", msg.time_usec * 1e-6, receive_s)
+        t = self._stamp("ODOMETRY", msg.time_usec * 1e-6, receive_s)
         if t is None:
             return None
         q = q / np.linalg.norm(q)
         self.buffer.add_pose(t, p, q, self.epoch)
-        return PoseEvent(t, p, q, "ODOMETRY", self.epoch)
+        return self._event(t, p, q, "ODOMETRY")
 
     def _local_position(self, msg, receive_s: float) -> PoseEvent | None:
         p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
         if not np.all(np.isfinite(p)):
             self.rejected["not_finite"] += 1
             return None
-        t = self._to_local("LOCAL_POSITION_NED", msg.time_boot_ms * 1e-3, receive_s)
+        t = self._stamp("LOCAL_POSITION_NED", msg.time_boot_ms * 1e-3, receive_s)
         if t is None:
             return None
         self.buffer.add_position(t, p, self.epoch)
         if self._last_attitude is None or abs(t - self._last_attitude[0]) > self.buffer.max_gap_s:
             return None
         src = "LOCAL_POSITION_NED+" + ("ATTITUDE_QUATERNION" if "ATTITUDE_QUATERNION" in self.last_receive_s else "ATTITUDE")
-        return PoseEvent(t, p, self._last_attitude[1], src, self.epoch)
+        return self._event(t, p, self._last_attitude[1], src)
 
     def _attitude(self, name: str, remote_s: float, q: np.ndarray, receive_s: float) -> None:
         if not (np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5):
             self.rejected["not_finite"] += 1
             return None
-        t = self._to_local(name, remote_s, receive_s)
+        t = self._stamp(name, remote_s, receive_s)
         if t is None:
             return None
         q = q / np.linalg.norm(q)

@@ -205,6 +205,20 @@ class MavlinkLink:
         except Exception:
             pass
 
-    def pose_age_s(self, now: float | None = None) -> float | None:
+    def pose_at(self, t_local: float):
+        """PoseQuery at ``t_local`` (our clock; a log's clock on replay), mapped to the autopilot's
+        clock with the current TIMESYNC estimate: interpolated, never extrapolated."""
+        from nbx_edge.mavlink.pose_buffer import NO_POSE, PoseQuery
+
+        t = self.timesync.to_remote(t_local)
+        return PoseQuery(NO_POSE) if t is None else self.buffer.query(t)
+
+    @property
+    def latest_pose_stamp(self) -> float | None:
+        """Our-clock time of the newest complete pose (None before one)."""
         t = self.buffer.latest_stamp
+        return None if t is None else self.timesync.to_local(t)
+
+    def pose_age_s(self, now: float | None = None) -> float | None:
+        t = self.latest_pose_stamp
         return None if t is None else (time.monotonic() if now is None else now) - t

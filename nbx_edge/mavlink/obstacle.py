@@ -130,7 +130,7 @@ class ObstaclePublisher:
         self._thread: threading.Thread | None = None
 
     def publish_once(self) -> bool:
-        t = self.link.buffer.latest_stamp
+        t = self.link.buffer.latest_stamp  # the autopilot's clock
         if t is None:
             return False
         q = self.link.buffer.query(t)

@@ -6,7 +6,7 @@ stamps (PX4's ODOMETRY fills both at once). A query at time t interpolates each 
 the samples that bracket t: lerp for position, slerp for attitude. It never extrapolates, never
 interpolates across a discontinuity (samples of different ``epoch``: an estimator reset or an
 autopilot reboot) and refuses brackets wider than ``max_gap_s`` (a stale pose).
-Stamps are seconds on our own clock (``time.monotonic()`` live, the log's clock on replay).
+Stamps are seconds on one clock: the link keeps the autopilot's (see MavlinkLink.pose_at).
 """
 
 from __future__ import annotations
@@ -135,7 +135,7 @@ class PoseBuffer:
             return min(len(self._pos.t), len(self._att.t))
 
     def query(self, t: float) -> PoseQuery:
-        """Pose at time ``t`` (our clock, seconds): lerp position, slerp attitude."""
+        """Pose at time ``t`` (seconds, the buffer's clock): lerp position, slerp attitude."""
         with self._lock:
             rp, p0, p1, ap = self._pos.bracket(t, self.max_gap_s)
             rq, q0, q1, aq = self._att.bracket(t, self.max_gap_s)

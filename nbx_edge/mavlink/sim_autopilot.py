@@ -166,7 +166,7 @@ class SimAutopilot:
             self.offset = self.offset + np.array([5.0, 0.0, 0.0])
         if a.reboot_at is not None and t >= a.reboot_at and "reboot" not in self.faults_done:
             self.faults_done.add("reboot")
-            self.boot = now  # boot clock restarts from 0
+            self.boot = self.t0 + a.reboot_at  # boot clock restarts from 0 at exactly that flight time
 
     def write_record(self) -> None:
         if not self.args.record:

@@ -47,6 +47,8 @@ class TimeSync:
         if rtt < 0 or rtt > 1.0:
             return False
         offset = (tc1_ns - ts1_ns) * 1e-9 - rtt / 2
+        if self._one_way is not None and not (self._one_way - rtt - 1e-3 <= offset <= self._one_way + self.jump_s):
+            return False  # contradicts the stamped messages (an answer from before a reboot)
         cur = self.offset_s
         if cur is not None and abs(offset - cur) > self.jump_s and self.synced:
             self.reset()
