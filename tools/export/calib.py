@@ -89,6 +89,25 @@ def redwood_frames(folder: Path, frame_ids, sample: float = 0.05, align: np.ndar
         yield fid, depth_to_world(depth, T, sample, rng)
 
 
+def sim_frames(n_frames: int, seed: int = 0, kind: str = "apartment", sample: float = 0.05):
+    """Yield (frame index, world points [M,3] float32, network frame) of the project's simulator
+    (nbx_edge.sim): a procedural furnished scene seen by the simulated PrimeSense camera along a
+    MAV flight, n_frames spread over the flight."""
+    from nbx_edge.frames import network_from_map
+    from nbx_edge.sim import DepthCamera, make_flight, make_scene
+
+    scene = make_scene(seed=seed, kind=kind)
+    flight = make_flight(scene, seed=seed, duration_s=max(10.0, n_frames / 2))
+    cam = DepthCamera(seed=seed)
+    K = cam.intrinsics
+    T_net_enu = network_from_map("enu")
+    rng = np.random.default_rng(seed)
+    for i in np.linspace(0, len(flight.T_world_cam) - 1, n_frames).round().astype(int):
+        depth = cam.render(scene, flight.T_world_cam[i])
+        yield int(i), depth_to_world(depth, T_net_enu @ flight.T_world_cam[i], sample, rng,
+                                     intrinsics=(K.fx, K.fy, K.cx, K.cy))
+
+
 def frame_ids_in(folder: Path) -> list[int]:
     return sorted(int(p.name[6:12]) for p in Path(folder).glob("frame-*.depth.png"))
 

@@ -124,11 +124,12 @@ def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> d
 
 def calibration_frames(calib: Path | None, n_frames: int, seed: int = 0, align: str = "redwood"):
     """(description, list of FrameCrops) from depth frames: `calib` (Redwood layout), else the shared
-    Redwood folder when present, else synthetic rooms (noted in the manifest)."""
+    Redwood folder when present, else the project's simulator (nbx_edge.sim; noted in the manifest)."""
     folder = Path(calib) if calib is not None else (cb.REDWOOD_DIR if cb.REDWOOD_DIR.is_dir() else None)
     if folder is None:
-        frames = [cb.crops_of_frame(p) for _, p in cb.synthetic_frames(n_frames, seed, n_points=12000)]
-        return f"synthetic box room ({n_frames} views): no depth frames given or found", [f for f in frames if f]
+        frames = [cb.crops_of_frame(p) for _, p in cb.sim_frames(n_frames, seed)]
+        return (f"nbx_edge.sim apartment seed {seed}, {n_frames} simulated depth frames "
+                f"(no depth folder given or found)", [f for f in frames if f])
     if not folder.is_dir():
         raise FileNotFoundError(f"calibration folder not found: {folder}")
     ids = cb.frame_ids_in(folder)
