@@ -88,6 +88,7 @@ class Edge:
         pix = geo.valid_pixels(depth, 1000.0, 0.0, 3.0)
         geo.valid_pixels(depth.astype(np.float32), 1.0, 0.0, 3.0)
         geo.pixels_to_camera_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0)
+        geo.depth_hit_keys(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4), self._origin, cfg.voxel_size_m)
         geo.sample_without_replacement(4, 2, 0)
         scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes)
         scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -128,8 +129,11 @@ class Edge:
                                              intrinsics.cx, intrinsics.cy)
             T_net_cam = self._T_net_map @ T_map_cam
             pts = geo.transform_points_f32(T_net_cam, pc)
+            # measured surface at full resolution: a voxel holding any return is never called free
+            hits = geo.depth_hit_keys(depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx,
+                                      intrinsics.cy, T_net_cam, self._origin, cfg.voxel_size_m)
             self._tick("sample", t0)
-            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp)
+            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, hits)
 
     def integrate_points(self, points_map: np.ndarray, sensor_origin: np.ndarray, stamp=None) -> dict:
         """Fuse already sampled points [N,3] (map frame) seen from sensor_origin [3] (map frame).
@@ -147,7 +151,9 @@ class Edge:
             o_net = geo.transform_points_f64(self._T_net_map, origin[None])[0]
             return self._integrate_net(pts_net, o_net, stamp)
 
-    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp) -> dict:
+    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, hit_keys=None) -> dict:
+        """Bin, allocate, encode, decode and publish network-frame points; hit_keys: voxels holding
+        measured points (default: those of pts)."""
         cfg = self.config
         t0 = time.perf_counter()
         if pts.shape[0]:
@@ -158,7 +164,8 @@ class Edge:
                                  "from lattice_origin_net_m)")
         keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
                                                         cfg.input_size_m, cfg.voxel_update_threshold)
-        hit_keys = geo.voxel_keys_of_points(pts, self._origin, cfg.voxel_size_m)
+        if hit_keys is None:
+            hit_keys = geo.voxel_keys_of_points(pts, self._origin, cfg.voxel_size_m)
         carve_keys = (geo.carve_rays(pts, sensor_net, self._origin, cfg.voxel_size_m, MAX_VOXELS_PER_RAY)
                       if cfg.carve_free_space and pts.shape[0] else np.empty(0, np.int64))
         self._tick("bin", t0)

@@ -364,3 +364,44 @@ def transform_points_f64(T, points):
         for a in range(3):
             out[i, a] = T[a, 0] * points[i, 0] + T[a, 1] * points[i, 1] + T[a, 2] * points[i, 2] + T[a, 3]
     return out
+
+
+@njit(cache=True, nogil=True)
+def depth_hit_keys(depth, pixels, units_per_m, fx, fy, cx, cy, T, origin, voxel_size):
+    """Unique keys [U] (ascending) of the voxel cubes holding the points of ALL pixels [k].
+
+    Same camera model as pixels_to_camera_points, transformed by T (4x4, camera -> network frame).
+    Used to mark measured surface at full resolution, not only in the sampled points.
+    """
+    H, W = depth.shape
+    cap = 1024
+    table = np.full(cap * 4, np.int64(-1))
+    out = np.empty(cap, np.int64)
+    n_out = 0
+    scale = np.float32(units_per_m)
+    last = np.int64(-2)
+    for i in range(pixels.shape[0]):
+        v = pixels[i] // W
+        u = pixels[i] - v * W
+        z = np.float64(np.float32(depth[v, u]) / scale)
+        x = (u - cx) * z / fx
+        y = (v - cy) * z / fy
+        ijk0 = np.int64(np.floor((T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3] - origin[0]) / voxel_size))
+        ijk1 = np.int64(np.floor((T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3] - origin[1]) / voxel_size))
+        ijk2 = np.int64(np.floor((T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3] - origin[2]) / voxel_size))
+        key = pack_key(ijk0, ijk1, ijk2)
+        if key == last:
+            continue
+        last = key
+        if _set_insert(table, key):
+            if n_out == out.shape[0]:
+                bigger = np.empty(out.shape[0] * 2, np.int64)
+                bigger[:n_out] = out[:n_out]
+                out = bigger
+                new_table = np.full(out.shape[0] * 4, np.int64(-1))
+                for q in range(n_out):
+                    _set_insert(new_table, out[q])
+                table = new_table
+            out[n_out] = key
+            n_out += 1
+    return np.sort(out[:n_out])

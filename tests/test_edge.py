@@ -141,6 +141,21 @@ def test_bad_input_is_refused_and_loses_nothing(edge, sim):
     assert edge.stats()["frames"] == before["frames"] and edge.stats()["voxels_allocated"] == before["voxels_allocated"]
 
 
+def test_unsampled_returns_are_never_free(nets):
+    """A small object (4 pixels: the 5% sample of this frame holds none of them) in front of a wall:
+    its voxel is crossed by rays to the wall but holds returns, so it must not be FREE."""
+    from nbx_edge.intrinsics import PRIMESENSE
+
+    depth = np.full((480, 640), 2900, np.uint16)  # wall at 2.9 m
+    depth[239:241, 319:321] = 1500  # 2 x 2 pixel object at 1.5 m on the optical axis
+    e = Edge(EdgeConfig(map_frame="enu"), models=nets)
+    T = make_transform(np.eye(3), (0.5, 0.5, 0.5))  # camera at a voxel centre looking along +z
+    e.integrate(depth, T, PRIMESENSE)
+    _, st = e.occupancy(np.array([[0.5, 0.5, 2.0], [0.5, 0.5, 0.9]]))  # the object's voxel, a voxel before it
+    assert st[0] != FREE and st[1] == FREE
+    assert not e.is_free(np.array([[0.5, 0.5, 0.6], [0.5, 0.5, 2.5]]))
+
+
 def test_empty_frame(nets, sim):
     _, intr, frames = sim
     e = Edge(EdgeConfig(map_frame="enu"), models=nets)

@@ -136,3 +136,17 @@ def test_golden_points_and_crops(golden):
             if z[f"c{J}_encoded_in_frames"][K]:
                 b = int(np.flatnonzero(flat == z[f"c{J}_crop_index"])[0])
                 assert np.array_equal(P[pidx[cidx == b]], z[f"c{J}_f{K}_points"])
+
+
+def test_depth_hit_keys_cover_every_pixel():
+    rng = np.random.default_rng(2)
+    depth = rng.integers(300, 2900, (60, 80)).astype(np.uint16)
+    from nbx_edge.frames import make_transform, quat_to_rotation
+
+    T = make_transform(quat_to_rotation(rng.normal(size=4)), rng.normal(size=3))
+    origin = np.array([0.1, -0.3, 0.2])
+    pix = G.valid_pixels(depth, 1000.0, 0.0, 3.0)
+    keys = G.depth_hit_keys(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5, T, origin, 0.5)
+    pc = G.pixels_to_camera_points(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5)
+    ref = G.voxel_keys_of_points(G.transform_points_f64(T, pc), origin, 0.5)
+    assert np.array_equal(keys, ref)
