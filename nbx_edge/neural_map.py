@@ -14,8 +14,8 @@ Storage (numpy arrays, usable from numba):
   (max of each 5^3 node block) and ``voxel_max`` int16.
 
 Tri-state (architecture.md §5, paper Sec. 3.3): a key not in the table is unknown; a voxel
-allocated as observed (crossed by sensor rays, no points) with N_v = 0 is free; a voxel whose cube
-held points but that was never encoded (below the 5% threshold), or that is encoded but not yet
+allocated as observed (crossed by sensor rays, no return) with N_v = 0 is free; a voxel whose cube
+held measured returns (any valid pixel of a frame, not only the sample) but that was never encoded (below the 5% threshold), or that is encoded but not yet
 decoded for the first time, stays unknown (conservative: measured surface is never called free);
 a decoded voxel is free per node where P_occ < tau_occ, occupied elsewhere.
 
