@@ -203,6 +203,8 @@ def write_redwood_folder(path, frames: Iterable[Frame], intrinsics: Intrinsics =
 
         frames = tqdm(frames, desc=f"writing {path.name}", unit="frame")
     for f in frames:
+        if not 0 <= int(f.frame_id) <= 999_999:
+            raise ValueError(f"frame id {f.frame_id} does not fit the 6-digit frame-XXXXXX names")
         if f.depth_mm.shape != (intrinsics.height, intrinsics.width):
             raise ValueError(f"frame {f.frame_id}: depth is {f.depth_mm.shape}, intrinsics say {(intrinsics.height, intrinsics.width)}")
         write_depth_png(depth_path(path, f.frame_id), f.depth_mm)

@@ -42,6 +42,25 @@ def test_exact_depth_lies_on_the_surface_and_is_the_first_hit(world):
         assert not scene.occupied(along.reshape(-1, 3)).any()
 
 
+def test_camera_agrees_with_world_frame_ray_casting(world):
+    """The camera's tiled, camera-frame kernels and Scene.first_hit (world frame, AABB culling,
+    independent ray-primitive code) give the same depth."""
+    scene, poses = world
+    cam = DepthCamera()
+    K = cam.intrinsics
+    rng = np.random.default_rng(4)
+    for T in poses[:4]:
+        d = cam.render_exact(scene, T)
+        v, u = rng.integers(0, K.height, 4000), rng.integers(0, K.width, 4000)
+        rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(len(u))], axis=1)
+        dirs = rays @ T[:3, :3].T
+        t = scene.first_hit(np.broadcast_to(T[:3, 3], dirs.shape), dirs)
+        z = t / np.linalg.norm(rays, axis=1)  # distance along the unit ray -> depth
+        hit = np.isfinite(z)
+        np.testing.assert_array_equal(hit, d[v, u] > 0)
+        np.testing.assert_allclose(d[v, u][hit], z[hit], rtol=1e-6, atol=1e-6)
+
+
 def test_tile_culling_matches_brute_force(world):
     scene, poses = world
     tiled, flat = DepthCamera(tile_px=16), DepthCamera(tile_px=640)

@@ -89,6 +89,8 @@ def test_bad_files_are_named(tmp_path):
         RedwoodFolder(folder)
     with pytest.raises(FileNotFoundError):
         RedwoodFolder(folder / "nope")
+    with pytest.raises(ValueError, match="6-digit"):
+        write_redwood_folder(tmp_path / "big", [Frame(1_000_000, np.zeros((480, 640), np.uint16), np.eye(4))])
 
 
 def test_bad_intrinsics_and_stamps(tmp_path):

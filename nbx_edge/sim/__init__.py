@@ -13,7 +13,7 @@ World frame ENU (z up, metres, floor at z = 0); camera poses T_world_cam are opt
 from __future__ import annotations
 
 from nbx_edge.sim.camera import DepthCamera
-from nbx_edge.sim.scene import Scene, ThinStructure, make_scene
+from nbx_edge.sim.scene import Door, Scene, ThinStructure, make_scene
 from nbx_edge.sim.trajectory import Flight, make_flight
 
 
@@ -27,4 +27,4 @@ def simulate_frames(scene: Scene, flight: Flight, camera: DepthCamera, rng=None)
         yield Frame(frame_id=i, depth_mm=camera.render(scene, T, rng=rng), T_world_cam=T.copy(), stamp_s=float(t))
 
 
-__all__ = ["DepthCamera", "Flight", "Scene", "ThinStructure", "make_flight", "make_scene", "simulate_frames"]
+__all__ = ["DepthCamera", "Door", "Flight", "Scene", "ThinStructure", "make_flight", "make_scene", "simulate_frames"]

@@ -412,3 +412,45 @@ def union_sdf_excluding(kinds, params, aabbs, points, owner):
     for i in prange(points.shape[0]):
         out[i] = _point_sdf(kinds, params, aabbs, points[i, 0], points[i, 1], points[i, 2], owner[i])
     return out
+
+
+@njit(cache=True, inline="always")
+def _ray_aabb(box, ox, oy, oz, dx, dy, dz, t_max):
+    """Entry t (>= 0) of the ray into an AABB (lo xyz, hi xyz), inf when missed before t_max."""
+    t0, t1 = 0.0, t_max
+    for a in range(3):
+        o = ox if a == 0 else oy if a == 1 else oz
+        d = dx if a == 0 else dy if a == 1 else dz
+        lo, hi = box[a], box[3 + a]
+        if d == 0.0:
+            if o < lo or o > hi:
+                return np.inf
+            continue
+        ta, tb = (lo - o) / d, (hi - o) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 > t1:
+            return np.inf
+    return t0
+
+
+@njit(cache=True, parallel=True)
+def union_first_hit(kinds, params, aabbs, origins, directions, t_max):
+    """First hit t [N] of rays origins + t directions ([N,3] each; t in units of |direction|)
+    with the union of primitives, inf when nothing is hit before t_max (or the origin is inside)."""
+    n = origins.shape[0]
+    out = np.full(n, np.inf)
+    for i in prange(n):
+        ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
+        dx, dy, dz = directions[i, 0], directions[i, 1], directions[i, 2]
+        best = t_max
+        for j in range(kinds.shape[0]):
+            if _ray_aabb(aabbs[j], ox, oy, oz, dx, dy, dz, best) >= best:
+                continue
+            t = prim_ray(kinds[j], params[j], ox, oy, oz, dx, dy, dz)
+            if t < best:
+                best = t
+        if best < t_max:
+            out[i] = best
+    return out

@@ -8,6 +8,7 @@ vertex of the ground-truth mesh lies on the zero level set of the scene's SDF.
     scene.occupied(points)   # [N] bool, exact point-in-solid
     scene.sdf(points)        # [N] float64, negative inside
     scene.mesh()             # (vertices [V,3], faces [F,3]) ground truth
+    scene.first_hit(o, d)    # [N] distance to the first surface along rays
 """
 
 from __future__ import annotations
@@ -100,6 +101,15 @@ class Scene:
     def occupied(self, points) -> np.ndarray:
         """Exact point-in-solid test [N] bool for points [N,3] (surface points are free)."""
         return prim.union_inside(self.kinds, self.params, self.aabbs, self._points(points))
+
+    def first_hit(self, origins, directions, max_range_m: float = 100.0) -> np.ndarray:
+        """Distance [N] along unit directions [N,3] from origins [N,3] to the first surface
+        (inf: none within max_range_m, or the origin is inside a solid). World frame."""
+        o, d = self._points(origins), self._points(directions)
+        if len(o) != len(d):
+            raise ValueError(f"origins and directions differ in length: {len(o)} vs {len(d)}")
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return prim.union_first_hit(self.kinds, self.params, self.aabbs, o, np.ascontiguousarray(d), float(max_range_m))
 
     def in_rooms(self, points) -> np.ndarray:
         """[N] bool: the point's (x, y) is inside one of the rooms' floor rectangles or in a door
