@@ -1,7 +1,8 @@
 """`nbx-edge bench`: integration and query speed on depth frames, as JSON.
 
 Frames: a Redwood-style folder (--data; default ../shared/data/redwood_apartment_13k when present,
-mapped with the golden alignment matrix A as T_net_map), else a simulated flight (ENU). The CPU
+mapped with the golden alignment matrix A as T_net_map), else (or with --data sim) a simulated
+flight (ENU). The CPU
 configuration decodes every updated voxel each frame (the paper's "overall" figure). The first
 frame is integrated once on a throw-away map (numba compilation, session warm-up) and not timed.
 
@@ -48,7 +49,10 @@ def load_frames(data: str | None, n: int, world: str | None = None):
     """(description, config kwargs, intrinsics, [(depth, T_map_cam, stamp)])."""
     from nbx_edge.dataset import RedwoodFolder
 
-    path = Path(data) if data else (DEFAULT_REDWOOD if DEFAULT_REDWOOD.is_dir() else None)
+    if data == "sim":
+        path = None
+    else:
+        path = Path(data) if data else (DEFAULT_REDWOOD if DEFAULT_REDWOOD.is_dir() else None)
     if path is not None:
         folder = RedwoodFolder(path)
         frames = [(f.depth_mm, f.T_world_cam, f.stamp_s) for f in (folder[i] for i in range(min(n, len(folder))))]

@@ -29,7 +29,7 @@ def dump_config(
 
 @app.command()
 def bench(
-    data: str = typer.Option(None, "--data", help="Redwood-style folder (default: ../shared data, else simulated)"),
+    data: str = typer.Option(None, "--data", help="Redwood-style folder or 'sim' (default: ../shared data, else simulated)"),
     frames: int = typer.Option(100, "--frames", help="frames to integrate"),
     models: str = typer.Option(None, "--models", help="exported model folder (default: bundled)"),
     precision: str = typer.Option("int8", "--precision", help="int8 | fp32"),

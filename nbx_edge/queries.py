@@ -128,9 +128,31 @@ def _box_seg_dist2(lo, hi, ax, ay, az, dx, dy, dz):
     return min(fc, fd, f(0.0), f(1.0))
 
 
+PIECE_M = 2.0  # long segments are checked as pieces of at most this length (same answer, less work)
+
+
 @njit(cache=True, nogil=True)
 def is_free_one(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_q):
-    """Scalar kernel: segment a -> b [3] (network frame). See the module docstring."""
+    """Scalar kernel: segment a -> b [3] (network frame). See the module docstring.
+
+    The capsule of a segment is the union of its pieces' capsules, so a long segment is checked
+    piece by piece (the work then grows with its length, not with its bounding box).
+    """
+    length = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
+    pieces = max(1, int(math.ceil(length / PIECE_M)))
+    p0 = np.empty(3)
+    p1 = np.empty(3)
+    for i in range(pieces):
+        for k in range(3):
+            p0[k] = a[k] + (b[k] - a[k]) * (i / pieces)
+            p1[k] = a[k] + (b[k] - a[k]) * ((i + 1) / pieces)
+        if not _is_free_piece(maps, p0, p1, radius, unknown_is_free, origin, spacing, n, thr_q):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_q):
     R = radius + spacing * 0.8660254037844386
     R2 = R * R
     ax, ay, az = a[0], a[1], a[2]

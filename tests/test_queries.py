@@ -98,6 +98,12 @@ def test_is_free_semantics(world):
     assert not free([2.2, 0.5, 0.5], [2.4, 0.5, 0.5])  # voxel with unmodelled points: unknown
     assert free([2.2, 0.5, 0.5], [2.4, 0.5, 0.5], unk=True)
     assert not free([5, 5, 5], [5, 5, 5])  # never observed
+    # long segments (checked piecewise) give the brute-force answer
+    for a, b in (([0.1, 0.5, 0.5], [5.0, 0.5, 0.5]), ([0.05, 0.05, 0.05], [1.95, 1.95, 1.95]),
+                 ([0.2, 0.95, 0.3], [0.2, 0.95, 1.7]), ([-3.0, 0.4, 0.6], [4.0, 0.45, 0.6])):
+        for r, unk in ((0.0, True), (0.2, True), (0.0, False)):
+            assert free(a, b, r, unk) == _brute_is_free(world, np.array(a, float), np.array(b, float), r, unk)
+    assert free([0.05, 0.5, 0.5], [0.95, 0.5, 0.5]) and free([0.05, 0.2, 0.5], [0.05, 1.8, 0.5], 0.0, True)
 
 
 def test_ray_ranges(world):
