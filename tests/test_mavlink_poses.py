@@ -210,3 +210,36 @@ def test_poses_cli_count_and_failure(tmp_path):
     r = subprocess.run([sys.executable, "-c", CLI, "poses", "--mavlink", str(empty)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "no poses decoded" in r.stderr and "px4" in r.stderr
+
+
+def _stamped(msg, comp=1):
+    ml = mavlink()
+    msg.pack(ml.MAVLink(None, srcSystem=1, srcComponent=comp))
+    return msg
+
+
+def test_attitude_fallback_and_odometry_preference():
+    ml = mavlink()
+    b = pb.PoseBuffer()
+    d = PoseDecoder(b)
+    hb = _stamped(ml.MAVLink_heartbeat_message(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3))
+    d.feed(hb, 0.0)
+    assert d.vehicle.autopilot == "ardupilot"
+    # Only ATTITUDE (Euler): used as the attitude source.
+    for k in range(5):
+        d.feed(_stamped(ml.MAVLink_attitude_message(1000 + 20 * k, 0.0, 0.0, 0.5, 0, 0, 0)), 10.0 + 0.02 * k)
+    ev = d.feed(_stamped(ml.MAVLink_local_position_ned_message(1070, 1.0, 2.0, -3.0, 0, 0, 0)), 10.07)
+    assert ev.source == "LOCAL_POSITION_NED+ATTITUDE"
+    np.testing.assert_allclose(ev.quaternion, yaw_q(0.5), atol=1e-7)
+    q = b.query(1.07)
+    assert q.ok and np.allclose(q.quaternion, yaw_q(0.5), atol=1e-7)
+    assert b.query(1.05).reason == pb.BEFORE_HISTORY  # no position before 1.07 s
+    # Once ATTITUDE_QUATERNION arrives, ATTITUDE is ignored.
+    d.feed(_stamped(ml.MAVLink_attitude_quaternion_message(1100, *yaw_q(0.2), 0, 0, 0, [0, 0, 0, 0])), 10.10)
+    d.feed(_stamped(ml.MAVLink_attitude_message(1120, 0.0, 0.0, 2.0, 0, 0, 0)), 10.12)
+    np.testing.assert_allclose(d._last_attitude[1], yaw_q(0.2), atol=1e-7)
+    assert b.query(1.11).reason == pb.NOT_YET  # the Euler sample at 1.12 was not stored
+    # ODOMETRY arriving: the LOCAL_POSITION_NED pair is then ignored (one consistent source).
+    d.feed(_odom(1_140_000, 7.0), 10.14)
+    assert d.feed(_stamped(ml.MAVLink_local_position_ned_message(1160, 99.0, 0, 0, 0, 0, 0)), 10.16) is None
+    assert b.query(1.14).position_ned[0] == pytest.approx(7.0)
