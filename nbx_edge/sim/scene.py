@@ -494,6 +494,25 @@ def _axis_points(a, b, skip_end_m: float = 0.0, step_m: float = 0.01):
     return a + s[:, None] * (b - a)
 
 
+def _guy_wire(b: _Builder, rng, foot, pole_r, top, lo, hi):
+    """A slanted wire (capsule, 1-1.6 cm) from high on the pole down to the floor, 1 mm off the
+    pole and resting on the floor; left out when it would touch anything else."""
+    for _ in range(10):
+        ang = rng.uniform(-math.pi, math.pi)
+        u = np.array([math.cos(ang), math.sin(ang), 0.0])
+        r = rng.uniform(0.005, 0.008)
+        z0, reach = rng.uniform(1.5, min(2.0, top - 0.2)), rng.uniform(0.8, 1.4)
+        a = foot + u * (pole_r + r + 0.001) + [0, 0, z0]
+        e = foot + u * (pole_r + r + 0.001 + reach) + [0, 0, r]
+        if np.any(e[:2] < lo + 0.3) or np.any(e[:2] > hi - 0.3):
+            continue
+        # clear of everything but the pole (near a) and the floor (near e) by a margin
+        if b.clearance(_axis_points(a + 0.05 * (e - a) / np.linalg.norm(e - a), e + [0, 0, 0.05], step_m=0.02)).min() < r + 0.02:
+            continue
+        b.add_thin(prim.capsule(a, e, r), "guy_wire", "cable")
+        return
+
+
 def _thin_structures(b: _Builder, placer: _Placer, rng, lo, hi, H, has_ceiling):
     """A floor-to-ceiling pole with a cable to the nearest wall, and a hanging lamp, each kept
     clear of everything built before (else left out)."""
@@ -521,6 +540,7 @@ def _thin_structures(b: _Builder, placer: _Placer, rng, lo, hi, H, has_ceiling):
         b.add_thin(prim.cylinder(p, p + [0, 0, top], pole_r), "pole", "pole")
         b.add_thin(prim.cylinder(a, e, cable_r), "cable", "cable")
         placer.claim(c, np.array([pole_r, pole_r]), 0.0)
+        _guy_wire(b, rng, p, pole_r, top, lo, hi)
         break
     if not has_ceiling:
         return
