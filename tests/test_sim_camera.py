@@ -61,11 +61,15 @@ def test_camera_agrees_with_world_frame_ray_casting(world):
         np.testing.assert_allclose(d[v, u][hit], z[hit], rtol=1e-6, atol=1e-6)
 
 
-def test_tile_culling_matches_brute_force(world):
+def test_tile_culling_and_threading_match_brute_force(world):
     scene, poses = world
-    tiled, flat = DepthCamera(tile_px=16), DepthCamera(tile_px=640)
+    tiled, flat, serial = DepthCamera(tile_px=16), DepthCamera(tile_px=640), DepthCamera(parallel=False, tile_px=8)
     for T in poses[:3]:
-        np.testing.assert_array_equal(tiled.render_exact(scene, T), flat.render_exact(scene, T))
+        d = tiled.render_exact(scene, T)
+        np.testing.assert_array_equal(d, flat.render_exact(scene, T))
+        np.testing.assert_array_equal(d, serial.render_exact(scene, T))
+        a = tiled.render(scene, T, rng=np.random.default_rng(1))
+        np.testing.assert_array_equal(a, serial.render(scene, T, rng=np.random.default_rng(1)))
 
 
 def test_sensor_noise_within_sigma_and_growing_with_depth(world):

@@ -248,82 +248,99 @@ def _cos_incidence(kind, co, p, t, dx, dy, dd):
     return abs(nx * dx + ny * dy + nz) / math.sqrt(dd)
 
 
+@njit(cache=True, inline="always", fastmath=_FAST)
+def _cast_tile(k, kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile, depth, hit):
+    """Cast the rays of tile k: depth z (0 = miss) and the index of the primitive hit (-1)."""
+    tw = (W + tile - 1) // tile
+    ty, tx = k // tw, k % tw
+    s, e = start[k], start[k + 1]
+    if s == e:
+        return
+    for v in range(ty * tile, min((ty + 1) * tile, H)):
+        dy = (v - cy) / fy
+        for u in range(tx * tile, min((tx + 1) * tile, W)):
+            dx = (u - cx) / fx
+            dd = dx * dx + dy * dy + 1.0
+            best = np.inf
+            best_j = -1
+            for m in range(s, e):
+                j = items[m]
+                if near[j] >= best:
+                    break
+                t = _ray_t(kinds[j], co[j], dx, dy, dd)
+                if t < best:
+                    best = t
+                    best_j = j
+            if best_j >= 0:
+                depth[v, u] = best
+                hit[v, u] = best_j
+
+
 @njit(cache=True, parallel=True, fastmath=_FAST)
-def _cast(kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile):
-    """Depth z [H,W] float32 (0 = miss) and the index [H,W] int32 of the primitive hit (-1)."""
+def _cast_parallel(kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile):
     depth = np.zeros((H, W), dtype=np.float32)
     hit = np.full((H, W), -1, dtype=np.int32)
-    tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
-    for k in prange(tw * th):
-        ty, tx = k // tw, k % tw
-        s, e = start[k], start[k + 1]
-        if s == e:
-            continue
-        for v in range(ty * tile, min((ty + 1) * tile, H)):
-            dy = (v - cy) / fy
-            for u in range(tx * tile, min((tx + 1) * tile, W)):
-                dx = (u - cx) / fx
-                dd = dx * dx + dy * dy + 1.0
-                best = np.inf
-                best_j = -1
-                for m in range(s, e):
-                    j = items[m]
-                    if near[j] >= best:
-                        break
-                    t = _ray_t(kinds[j], co[j], dx, dy, dd)
-                    if t < best:
-                        best = t
-                        best_j = j
-                if best_j >= 0:
-                    depth[v, u] = best
-                    hit[v, u] = best_j
+    for k in prange(((W + tile - 1) // tile) * ((H + tile - 1) // tile)):
+        _cast_tile(k, kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile, depth, hit)
     return depth, hit
 
 
-@njit(cache=True, parallel=True, fastmath=_FAST)
-def _incidence(kinds, co, params_cam, depth, hit, fx, fy, cx, cy):
-    """|cos incidence| [H,W] float32 of each pixel's ray at its hit (0 where none)."""
-    H, W = depth.shape
-    out = np.zeros((H, W), dtype=np.float32)
-    for v in prange(H):
-        dy = (v - cy) / fy
-        for u in range(W):
-            j = hit[v, u]
-            if j < 0:
+@njit(cache=True, fastmath=_FAST)
+def _cast_serial(kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile):
+    depth = np.zeros((H, W), dtype=np.float32)
+    hit = np.full((H, W), -1, dtype=np.int32)
+    for k in range(((W + tile - 1) // tile) * ((H + tile - 1) // tile)):
+        _cast_tile(k, kinds, co, near, start, items, fx, fy, cx, cy, W, H, tile, depth, hit)
+    return depth, hit
+
+
+@njit(cache=True, inline="always")
+def _sensor_row(v, kinds, co, params_cam, depth, hit, normal, uniform, fx, fy, cx, cy, model, out):
+    """Sensor model for image row v: exact depth -> uint16 mm (see the module docstring).
+    model = (depth_min_m, depth_max_m, sigma_base_m, sigma_quad_per_m, fb_px_m,
+    disparity_step_px, cos_grazing_start, cos_grazing_max, dropout_prob)."""
+    depth_min_m, depth_max_m, sigma_base_m, sigma_quad_per_m = model[0], model[1], model[2], model[3]
+    fb_px_m, disparity_step_px, cos_start, cos_max, dropout_prob = model[4], model[5], model[6], model[7], model[8]
+    W = depth.shape[1]
+    dy = (v - cy) / fy
+    for u in range(W):
+        j = hit[v, u]
+        if j < 0:
+            continue
+        z = np.float64(depth[v, u])
+        dx = (u - cx) / fx
+        c = _cos_incidence(kinds[j], co[j], params_cam[j], z, dx, dy, dx * dx + dy * dy + 1.0)
+        if c < cos_max:
+            continue
+        p_keep = 1.0 - dropout_prob
+        if c < cos_start:
+            p_keep *= (c - cos_max) / (cos_start - cos_max)
+        if uniform[v, u] >= p_keep:
+            continue
+        z = z + normal[v, u] * (sigma_base_m + sigma_quad_per_m * z * z)
+        if disparity_step_px > 0.0 and z > 0.0:
+            disp = math.floor(fb_px_m / z / disparity_step_px + 0.5) * disparity_step_px
+            if disp <= 0.0:
                 continue
-            dx = (u - cx) / fx
-            out[v, u] = _cos_incidence(kinds[j], co[j], params_cam[j], np.float64(depth[v, u]), dx, dy, dx * dx + dy * dy + 1.0)
-    return out
+            z = fb_px_m / disp
+        if z < depth_min_m or z > depth_max_m:
+            continue
+        out[v, u] = np.uint16(math.floor(z * 1000.0 + 0.5))
 
 
 @njit(cache=True, parallel=True)
-def _sensor(depth, cos_inc, normal, uniform, depth_min_m, depth_max_m, sigma_base_m, sigma_quad_per_m, fb_px_m, disparity_step_px, cos_grazing_start, cos_grazing_max, dropout_prob):
-    """Exact depth [H,W] -> uint16 mm with the sensor model (see the module docstring), given
-    standard normal and uniform [0,1) draws [H,W] per pixel."""
-    H, W = depth.shape
-    out = np.zeros((H, W), dtype=np.uint16)
-    for v in prange(H):
-        for u in range(W):
-            z = np.float64(depth[v, u])
-            if z <= 0.0:
-                continue
-            c = np.float64(cos_inc[v, u])
-            if c < cos_grazing_max:
-                continue
-            p_keep = 1.0 - dropout_prob
-            if c < cos_grazing_start:
-                p_keep *= (c - cos_grazing_max) / (cos_grazing_start - cos_grazing_max)
-            if uniform[v, u] >= p_keep:
-                continue
-            z = z + normal[v, u] * (sigma_base_m + sigma_quad_per_m * z * z)
-            if disparity_step_px > 0.0 and z > 0.0:
-                disp = math.floor(fb_px_m / z / disparity_step_px + 0.5) * disparity_step_px
-                if disp <= 0.0:
-                    continue
-                z = fb_px_m / disp
-            if z < depth_min_m or z > depth_max_m:
-                continue
-            out[v, u] = np.uint16(math.floor(z * 1000.0 + 0.5))
+def _sensor_parallel(kinds, co, params_cam, depth, hit, normal, uniform, fx, fy, cx, cy, model):
+    out = np.zeros(depth.shape, dtype=np.uint16)
+    for v in prange(depth.shape[0]):
+        _sensor_row(v, kinds, co, params_cam, depth, hit, normal, uniform, fx, fy, cx, cy, model, out)
+    return out
+
+
+@njit(cache=True)
+def _sensor_serial(kinds, co, params_cam, depth, hit, normal, uniform, fx, fy, cx, cy, model):
+    out = np.zeros(depth.shape, dtype=np.uint16)
+    for v in range(depth.shape[0]):
+        _sensor_row(v, kinds, co, params_cam, depth, hit, normal, uniform, fx, fy, cx, cy, model, out)
     return out
 
 
@@ -334,7 +351,8 @@ class DepthCamera:
     disparity_step_px for a projector-camera baseline of baseline_m (0 disables), then rounding
     to mm. Incidence beyond grazing_start_deg drops pixels with a probability rising linearly to
     1 at grazing_max_deg; dropout_prob drops any pixel at random. No return (0) below
-    depth_min_m or beyond depth_max_m. seed seeds the camera's own noise stream.
+    depth_min_m or beyond depth_max_m. parallel: numba threads (off: one thread, which wins on
+    a machine other jobs keep busy). seed seeds the camera's own noise stream.
     """
 
     def __init__(
@@ -350,6 +368,7 @@ class DepthCamera:
         grazing_max_deg: float = 85.0,
         dropout_prob: float = 0.002,
         tile_px: int = 16,
+        parallel: bool = True,
         seed: int = 0,
     ):
         if not 0.0 <= depth_min_m < depth_max_m:
@@ -371,11 +390,28 @@ class DepthCamera:
         self.grazing_start_deg, self.grazing_max_deg = float(grazing_start_deg), float(grazing_max_deg)
         self.dropout_prob = float(dropout_prob)
         self.tile_px = int(tile_px)
+        self.parallel = bool(parallel)
         self.seed = int(seed)
         self._rng = np.random.default_rng(seed)
 
-    def _cast(self, scene, T_world_cam, with_cos: bool):
-        """(depth [H,W] float32 m, |cos incidence| [H,W] float32 or None)."""
+    def _model(self) -> np.ndarray:
+        """The sensor model parameters as _sensor_row reads them."""
+        return np.array(
+            [
+                self.depth_min_m,
+                self.depth_max_m,
+                self.sigma_base_m,
+                self.sigma_quad_per_m,
+                self.intrinsics.fx * self.baseline_m,
+                self.disparity_step_px,
+                math.cos(math.radians(self.grazing_start_deg)),
+                math.cos(math.radians(self.grazing_max_deg)),
+                self.dropout_prob,
+            ]
+        )
+
+    def _cast(self, scene, T_world_cam):
+        """(depth [H,W] float32 m, hit [H,W] int32, ray coefficients, camera-frame params)."""
         T = np.asarray(T_world_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
@@ -387,37 +423,24 @@ class DepthCamera:
         rect, near = _screen_bounds(oc, _BOX_CORNERS, _BOX_EDGES, K.fx, K.fy, K.cx, K.cy, K.width, K.height)
         start, items = _bin_tiles(rect, near, K.width, K.height, self.tile_px)
         co = _ray_coefficients(scene.kinds, pc)
-        depth, hit = _cast(scene.kinds, co, near, start, items, K.fx, K.fy, K.cx, K.cy, K.width, K.height, self.tile_px)
-        if not with_cos:
-            return depth, None
-        return depth, _incidence(scene.kinds, co, pc, depth, hit, K.fx, K.fy, K.cx, K.cy)
+        cast = _cast_parallel if self.parallel else _cast_serial
+        depth, hit = cast(scene.kinds, co, near, start, items, K.fx, K.fy, K.cx, K.cy, K.width, K.height, self.tile_px)
+        return depth, hit, co, pc
 
     def render_exact(self, scene, T_world_cam) -> np.ndarray:
         """Exact depth z [H,W] float32 in metres (0 = no surface), no sensor model or range limits."""
-        return self._cast(scene, T_world_cam, with_cos=False)[0]
+        return self._cast(scene, T_world_cam)[0]
 
     def render(self, scene, T_world_cam, rng: np.random.Generator | None = None) -> np.ndarray:
         """Sensor depth [H,W] uint16 in mm (0 = no return). rng: noise source (default: the
         camera's own stream, so a camera built with the same seed repeats the same frames)."""
-        depth, cos_inc = self._cast(scene, T_world_cam, with_cos=True)
+        depth, hit, co, pc = self._cast(scene, T_world_cam)
         rng = rng if rng is not None else self._rng
         normal = rng.standard_normal(depth.shape, dtype=np.float32)
         uniform = rng.random(depth.shape, dtype=np.float32)
-        return _sensor(
-            depth,
-            cos_inc,
-            normal,
-            uniform,
-            self.depth_min_m,
-            self.depth_max_m,
-            self.sigma_base_m,
-            self.sigma_quad_per_m,
-            self.intrinsics.fx * self.baseline_m,
-            self.disparity_step_px,
-            math.cos(math.radians(self.grazing_start_deg)),
-            math.cos(math.radians(self.grazing_max_deg)),
-            self.dropout_prob,
-        )
+        K = self.intrinsics
+        sensor = _sensor_parallel if self.parallel else _sensor_serial
+        return sensor(scene.kinds, co, pc, depth, hit, normal, uniform, K.fx, K.fy, K.cx, K.cy, self._model())
 
     def sigma_m(self, z_m):
         """Noise standard deviation (m) at depth z_m, before quantisation."""

@@ -3,9 +3,9 @@
     .venv/bin/python tools/sim/bench_render.py [--frames 30] [--kind room] [--seed 0]
 
 Renders frames along a simulated flight (after a warm-up that compiles the numba kernels) and
-reports per-frame times: exact ray casting (render_exact), full sensor model (render), and, as
-the same-run baseline, ray casting without tile culling (one tile for the whole image). Wall
-times use all numba threads; "cpu_1thread" repeats with one numba thread and reports process
+reports per-frame times: exact ray casting (render_exact), full sensor model (render), both also
+with parallel=False (one thread), and, as the same-run baseline, ray casting without tile
+culling (one tile for the whole image). Wall times use all numba threads unless serial; "cpu_1thread" repeats with one numba thread and reports process
 CPU time, which other jobs on a busy machine inflate much less than wall time.
 """
 
@@ -50,11 +50,14 @@ def main():
     idx = np.linspace(0, len(flight.T_world_cam) - 1, args.frames).astype(int)
     poses = flight.T_world_cam[idx]
     cam = DepthCamera(tile_px=args.tile_px, seed=0)
+    serial = DepthCamera(tile_px=args.tile_px, parallel=False, seed=0)
     flat = DepthCamera(tile_px=max(cam.intrinsics.width, cam.intrinsics.height), seed=0)
-    for c in (cam, flat):  # warm-up: compile / load the cached kernels
+    for c in (cam, serial, flat):  # warm-up: compile / load the cached kernels
         c.render(scene, poses[0])
     exact = _times_ms(lambda T: cam.render_exact(scene, T), poses)
     full = _times_ms(lambda T: cam.render(scene, T), poses)
+    exact_serial = _times_ms(lambda T: serial.render_exact(scene, T), poses)
+    full_serial = _times_ms(lambda T: serial.render(scene, T), poses)
     base = _times_ms(lambda T: flat.render_exact(scene, T), poses)
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
@@ -74,6 +77,8 @@ def main():
                 "tile_px": args.tile_px,
                 "render_exact": _stats(exact),
                 "render": _stats(full),
+                "serial_render_exact": _stats(exact_serial),
+                "serial_render": _stats(full_serial),
                 "baseline_no_tiles_render_exact": _stats(base),
                 "speedup_vs_baseline": round(float(np.median(base) / np.median(exact)), 2),
                 "cpu_1thread": {"render_exact": _stats(cpu_exact), "render": _stats(cpu_full), "baseline_no_tiles_render_exact": _stats(cpu_base)},
