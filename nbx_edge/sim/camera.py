@@ -28,6 +28,21 @@ _BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz
 _BOX_EDGES = np.array([[i, j] for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1], dtype=np.int64)
 
 
+@njit(cache=True, inline="always")
+def _move_point(R, t, src, dst):
+    """dst[0:3] = R src[0:3] + t (no BLAS: numba's matmul would need SciPy)."""
+    for a in range(3):
+        dst[a] = R[a, 0] * src[0] + R[a, 1] * src[1] + R[a, 2] * src[2] + t[a]
+
+
+@njit(cache=True, inline="always")
+def _move_rotation(R, src, dst):
+    """dst[0:9] = (R @ src[0:9].reshape(3, 3)).ravel(), row-major."""
+    for a in range(3):
+        for b in range(3):
+            dst[3 * a + b] = R[a, 0] * src[b] + R[a, 1] * src[3 + b] + R[a, 2] * src[6 + b]
+
+
 @njit(cache=True)
 def _to_camera(kinds, params, obbs, R, t):
     """Primitive params and OBBs [P,15] moved into the camera frame (x_cam = R x + t)."""
@@ -35,15 +50,13 @@ def _to_camera(kinds, params, obbs, R, t):
     pc = params.copy()
     oc = obbs.copy()
     for i in range(P):
+        _move_point(R, t, params[i, 0:3], pc[i, 0:3])
         if kinds[i] == BOX:
-            pc[i, 0:3] = R @ params[i, 0:3] + t
-            pc[i, 6:15] = (R @ params[i, 6:15].reshape(3, 3)).ravel()
-        else:
-            pc[i, 0:3] = R @ params[i, 0:3] + t
-            if kinds[i] != SPHERE:
-                pc[i, 3:6] = R @ params[i, 3:6] + t
-        oc[i, 0:3] = R @ obbs[i, 0:3] + t
-        oc[i, 6:15] = (R @ obbs[i, 6:15].reshape(3, 3)).ravel()
+            _move_rotation(R, params[i, 6:15], pc[i, 6:15])
+        elif kinds[i] != SPHERE:
+            _move_point(R, t, params[i, 3:6], pc[i, 3:6])
+        _move_point(R, t, obbs[i, 0:3], oc[i, 0:3])
+        _move_rotation(R, obbs[i, 6:15], oc[i, 6:15])
     return pc, oc
 
 
