@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nbx_edge.sim import primitives as prim
-from nbx_edge.sim.tessellate import merge_meshes, primitive_mesh
+from nbx_edge.sim.tessellate import primitive_mesh
 
 SCENE_KINDS = ("room", "apartment")
 WALL_THICKNESS_M = 0.1
@@ -628,4 +628,4 @@ def make_scene(seed: int, kind: str = "room", *, ceiling: bool = True, furnish: 
     )
 
 
-__all__ = ["Door", "Scene", "ThinStructure", "SCENE_KINDS", "make_scene", "merge_meshes"]
+__all__ = ["Door", "Scene", "ThinStructure", "SCENE_KINDS", "make_scene"]
