@@ -68,11 +68,13 @@ def table_markdown(meta: dict, rows: list[dict]) -> str:
             cells += [f"{ra['seconds_per_frame']:.3f}", f"{rb['seconds_per_frame']:.3f}"]
             lines.append(f"| {s:.3f} | " + " | ".join(cells) + " |")
         lines.append("")
-    lines += ["## All rows", "", "| method | sigma_T (m) | " + " | ".join(h for _, h, _ in COLUMNS) + " | s/frame |",
-              "|---" * (len(COLUMNS) + 3) + "|"]
+    extra = (("false_free_rate_unknown_free", "False-free (unknown=free)"),
+             ("false_blocked_rate_unknown_free", "False-blocked (unknown=free)"))
+    lines += ["## All rows", "", "| method | sigma_T (m) | " + " | ".join(h for _, h, _ in COLUMNS) + " | "
+              + " | ".join(h for _, h in extra) + " | s/frame |", "|---" * (len(COLUMNS) + len(extra) + 3) + "|"]
     for r in rows:
         lines.append(f"| {r['label']} | {r['sigma_t']:.3f} | " + " | ".join(_fmt(r[k]) for k, _, _ in COLUMNS)
-                     + f" | {r['seconds_per_frame']:.3f} |")
+                     + " | " + " | ".join(_fmt(r.get(k)) for k, _ in extra) + f" | {r['seconds_per_frame']:.3f} |")
     radii = sorted({k for r in rows for k in r["safety_by_radius"]}, key=float)
     lines += ["", "## Planner safety by radius (false-free / false-blocked)", "",
               "| method | sigma_T (m) | " + " | ".join(f"r = {k} m" for k in radii) + " |",
@@ -95,7 +97,9 @@ def plot(out: Path, rows: list[dict]) -> list[Path]:
     methods = list(dict.fromkeys(r["method"] for r in rows))
     paths = []
     specs = (("recall_vs_sigma.png", (("recall", "-", "recall"), ("recall_no_floor", "--", "recall*")), "recall at 0.05 m"),
-             ("safety_vs_sigma.png", (("false_free_rate", "-", "false-free"), ("false_blocked_rate", "--", "false-blocked")),
+             ("safety_vs_sigma.png", (("false_free_rate", "-", "false-free"), ("false_blocked_rate", "--", "false-blocked"),
+                                      ("false_free_rate_unknown_free", "-.", "false-free, unknown=free"),
+                                      ("false_blocked_rate_unknown_free", ":", "false-blocked, unknown=free")),
               "rate (planner segments)"))
     for name, series, ylabel in specs:
         fig, ax = plt.subplots(figsize=(6, 4))
