@@ -239,7 +239,7 @@ def run_demo(out: str = "out/demo", frames: int = 60, models: str | None = None,
             (tmp / "t0.tmp").write_text(repr(time.monotonic() + 0.5))
             os.replace(tmp / "t0.tmp", t0_file)
 
-        opts = RunOptions(depth=f"fifo:{fifo}", mavlink=f"udpin:127.0.0.1:{port}", save=str(out_dir / "map.nbx"),
+        opts = RunOptions(depth=f"fifo:{fifo}?once=1", mavlink=f"udpin:127.0.0.1:{port}", save=str(out_dir / "map.nbx"),
                           max_frames=n, duration_s=max(10.0, time_limit_s - (time.monotonic() - t_start)),
                           status=status, edge=edge, on_ready=start_flight)
         runner = Runner(cfg, opts)

@@ -162,3 +162,22 @@ def test_v4l2_abi_constants():
     assert v4l2.DEPTH_FORMATS["Z16"] == 0x2036315A and v4l2.DEPTH_FORMATS["Y16"] == 0x20363159
     b = v4l2.pack_buffer(3)
     assert len(b) == 88 and v4l2.unpack_buffer(b)["index"] == 3
+
+
+def test_fifo_once_ends_with_its_writer(tmp_path):
+    fifo = tmp_path / "once.fifo"
+    os.mkfifo(fifo)
+    src = ReopeningSource(get_source(f"fifo:{fifo}?once=1"))
+
+    def writer():
+        fd = os.open(fifo, os.O_WRONLY)
+        os.write(fd, rs.pack_frame(frame(1), sequence=1))
+        os.close(fd)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    assert [f.sequence for f in _read_n(src, 1)] == [1]
+    t.join()
+    with pytest.raises(EndOfStream):
+        for _ in range(50):
+            src.read(0.1)

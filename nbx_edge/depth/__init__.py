@@ -4,7 +4,7 @@ Source specs (``nbx-edge run --depth SPEC``):
 - ``/dev/videoN`` or ``v4l2:/dev/videoN``: V4L2 capture node, Z16 (``v4l2:/dev/video2?format=Y16``)
 - ``fifo:PATH``, ``stream:PATH``, or a path that is a FIFO / character device: raw frame stream
   (header documented in :mod:`nbx_edge.depth.rawstream`); ``fifo:`` may name a FIFO that
-  does not exist yet (it is waited for)
+  does not exist yet (it is waited for); ``fifo:PATH?once=1`` ends when its writer closes
 - a directory or ``folder:PATH``: Redwood / TUM folder replay
 - ``realsense`` or ``realsense:SERIAL``: pyrealsense2 (extra ``realsense``)
 """
@@ -35,7 +35,7 @@ def get_source(spec: str, *, width: int = 0, height: int = 0, depth_scale_m: flo
     if kind in ("fifo", "stream"):
         from nbx_edge.depth.rawstream import RawStreamSource
 
-        return RawStreamSource(rest)
+        return RawStreamSource(rest, once=opts.get("once") in ("1", "true"))
     if kind == "folder":
         from nbx_edge.depth.folder import FolderSource
 

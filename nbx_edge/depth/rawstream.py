@@ -93,8 +93,9 @@ def parse_header(buf: bytes) -> dict:
 class RawStreamSource:
     """Frames from a FIFO / character device / file path in the format above."""
 
-    def __init__(self, path: str, chunk_bytes: int = 1 << 20):
+    def __init__(self, path: str, chunk_bytes: int = 1 << 20, once: bool = False):
         self.path = path
+        self.once = once  # the stream ends (EndOfStream) when the writer closes, instead of waiting for another
         self.name = f"stream:{path}"
         self.chunk_bytes = chunk_bytes
         self.fd: int | None = None
@@ -132,7 +133,7 @@ class RawStreamSource:
         except OSError as e:  # ENODEV, EIO: device gone
             raise SourceGone(e.errno, f"{self.path}: {e.strerror}") from e
         if not data:
-            if self._regular:
+            if self._regular or self.once:
                 from nbx_edge.depth.base import EndOfStream
 
                 raise EndOfStream(self.path)

@@ -72,7 +72,6 @@ class SimAutopilot:
                 self.intervals[mid] = 1.0 / args.stream_rate_hz
         self.next_send: dict[int, float] = {}
         self.reset_counter = 0
-        self.offset = np.zeros(3)
         self.faults_done: set[str] = set()
         self.record = {
             "style": args.style,
@@ -95,11 +94,19 @@ class SimAutopilot:
     def boot_s(self, now: float) -> float:
         return now - self.boot
 
-    def send_stream(self, mid: int, now: float) -> None:
+    def _after(self, fault_at, t_flight: float) -> bool:
+        return fault_at is not None and math.isfinite(self.t0) and t_flight >= fault_at
+
+    def send_stream(self, mid: int, when: float) -> None:
+        """Send message ``mid`` describing the vehicle at time ``when`` (our clock), stamped with
+        the autopilot clock of that instant; faults apply by flight time, so they are exact."""
         ml, mav = self.ml, self.link.mav
-        p, q = sample_trajectory(self.traj, now - self.t0)
-        p = p + self.offset
-        tb = self.boot_s(now)
+        t_flight = when - self.t0
+        p, q = sample_trajectory(self.traj, t_flight)
+        reset = self._after(self.args.reset_at, t_flight)
+        self.reset_counter = int(reset)
+        p = p + (np.array([5.0, 0.0, 0.0]) if reset else 0.0)
+        tb = when - (self.t0 + self.args.reboot_at) if self._after(self.args.reboot_at, t_flight) else self.boot_s(when)
         if mid == 331:
             nan9 = [float("nan")] + [0.0] * 20
             mav.send(ml.MAVLink_odometry_message(
@@ -160,10 +167,6 @@ class SimAutopilot:
         if a.drop_streams_at is not None and t >= a.drop_streams_at and "drop" not in self.faults_done:
             self.faults_done.add("drop")
             self.intervals = {mid: 0.0 for mid in STREAMABLE}
-        if a.reset_at is not None and t >= a.reset_at and "reset" not in self.faults_done:
-            self.faults_done.add("reset")
-            self.reset_counter += 1
-            self.offset = self.offset + np.array([5.0, 0.0, 0.0])
         if a.reboot_at is not None and t >= a.reboot_at and "reboot" not in self.faults_done:
             self.faults_done.add("reboot")
             self.boot = self.t0 + a.reboot_at  # boot clock restarts from 0 at exactly that flight time
@@ -193,9 +196,12 @@ class SimAutopilot:
                 if period <= 0:
                     continue
                 due = self.next_send.get(mid, now)
-                if now >= due:
-                    self.send_stream(mid, now)
-                    self.next_send[mid] = max(due + period, now - period)
+                missed = 0
+                while now >= due and missed < 50:  # late (descheduled): send what was due, as it was
+                    self.send_stream(mid, due)
+                    due += period
+                    missed += 1
+                self.next_send[mid] = max(due, now - period)
             while (msg := self.link.recv_msg()) is not None:
                 self.handle(msg, time.monotonic())
             if now >= next_rec:
