@@ -148,6 +148,9 @@ def test_factory_and_vanished_devices(tmp_path):
     fifo_later.close()
     with pytest.raises(ValueError, match="pixel_format"):
         get_source("v4l2:/dev/video0?format=RGB3")
+    # A character device that is not a camera: a clear error, not an endless reopen.
+    with pytest.raises(ValueError, match="not a V4L2 device"):
+        ReopeningSource(get_source("v4l2:/dev/null")).read(0.1)
 
 
 def test_v4l2_abi_constants():

@@ -102,7 +102,12 @@ class V4L2Source:
 
     def _setup(self) -> None:
         cap = bytearray(CAPABILITY.size)
-        fcntl.ioctl(self.fd, VIDIOC_QUERYCAP, cap)
+        try:
+            fcntl.ioctl(self.fd, VIDIOC_QUERYCAP, cap)
+        except OSError as e:
+            if e.errno in (errno.ENOTTY, errno.EINVAL):
+                raise ValueError(f"{self.path} is not a V4L2 device (VIDIOC_QUERYCAP: {e.strerror})") from None
+            raise
         driver, card, _, _, caps, device_caps = CAPABILITY.unpack(bytes(cap))
         caps = device_caps if caps & CAP_DEVICE_CAPS else caps
         if not caps & CAP_VIDEO_CAPTURE:
