@@ -148,7 +148,7 @@ def _table(summary: dict) -> None:
         ("frames dropped", json.dumps(r["frames_dropped"]) if r["frames_dropped"] else "0"),
         ("mapping rate", f"{r['frame_rate_hz']:.2f} frames/s"),
         ("integrate per frame (mean / p95)", f"{r['integrate_ms_mean']:.0f} / {r['integrate_ms_p95']:.0f} ms" if r["integrate_ms_mean"] else "-"),
-        ("frame age when integrated (mean)", f"{r['frame_age_ms_mean'] / 1e3:.1f} s (the FIFO holds frames while the CPU catches up)"
+        ("frame age when integrated (mean)", f"{r['frame_age_ms_mean'] / 1e3:.1f} s (queued in the FIFO)"
          if r["frame_age_ms_mean"] else "-"),
         ("voxels allocated / encoded", f"{r['voxels_allocated']} / {r['voxels_encoded']}"),
         ("pose messages", json.dumps(r["mavlink"]["pose_messages"])),
