@@ -27,7 +27,7 @@ from tools.train import common
 from tools.train.data import CropSet
 from tools.train.make_data import get_data_config
 
-TRAIN_FIELDS = ["step", "crops_seen", "wall_s", "loss", "lr", "points_per_crop", "step_s"]
+TRAIN_FIELDS = ["step", "crops_seen", "wall_s", "loss", "lr", "points_per_crop", "step_s"]  # loss: mean since the last row
 
 
 class Backbone(nn.Module):
@@ -190,6 +190,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
                desc="backbone", unit="step", mininterval=5.0)
     import time
 
+    window = []   # losses since the last log row (the row holds their mean)
     while True:
         stop = budget.exhausted() or (max_steps is not None and state["step"] >= max_steps)
         if common.agree_stop(rt, stop):
@@ -209,9 +210,12 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         state["wall_s"] = wall0 + budget.elapsed_s
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.4f}", crops=len(trainset))
+        window.append(loss)
         if log is not None and (state["step"] % int(tc.get("log_every", 10)) == 0 or state["step"] == 1):
-            log.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], loss=loss,
-                      lr=optimizer.param_groups[0]["lr"], points_per_crop=len(batch["points"]) / bs, step_s=dt)
+            log.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"],
+                      loss=float(np.mean(window)), lr=optimizer.param_groups[0]["lr"],
+                      points_per_crop=len(batch["points"]) / bs, step_s=dt)
+            window.clear()
         if state["step"] % int(tc.get("val_every", 250)) == 0:
             run_val()
         if rt.is_main and state["step"] % int(tc.get("ckpt_every", 250)) == 0:

@@ -193,6 +193,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
 
     bar = tqdm(total=max_steps, initial=state["step"], disable=not (progress and rt.is_main),
                desc="fusion", unit="step", mininterval=5.0)
+    window = []   # losses since the last log row (the row holds their mean)
     while True:
         stop = budget.exhausted() or (max_steps is not None and state["step"] >= max_steps)
         if common.agree_stop(rt, stop):
@@ -218,10 +219,13 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         state["wall_s"] = wall0 + budget.elapsed_s
         bar.update(1)
         bar.set_postfix(loss=f"{lv:.4f}")
+        window.append((lv, float(l_fea.detach()), float(l_rec.detach())))
         if log is not None and (state["step"] % int(tc.get("log_every", 10)) == 0 or state["step"] == 1):
-            log.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], loss=lv,
-                      l_fea=float(l_fea.detach()), l_rec=float(l_rec.detach()), lr=optimizer.param_groups[0]["lr"],
+            m = np.mean(window, axis=0)
+            log.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], loss=float(m[0]),
+                      l_fea=float(m[1]), l_rec=float(m[2]), lr=optimizer.param_groups[0]["lr"],
                       scans_per_crop=float(count.mean()), step_s=time.perf_counter() - t0)
+            window.clear()
         if state["step"] % int(tc.get("val_every", 100)) == 0:
             run_val()
         if rt.is_main and state["step"] % int(tc.get("ckpt_every", 100)) == 0:

@@ -51,17 +51,17 @@ data:
 train:
   train_split: fusion_train
   val_split: fusion_val
-  batch_size: 8
+  batch_size: 4
   lr: 1.0e-5             # small: the net starts as the identity (plain averaging)
   grad_clip: 1.0
   max_steps: null
-  log_every: 10
+  log_every: 2
   val_every: 100
   ckpt_every: 100
   refresh_every: 200
   reserve_s: 40
   max_crops_in_memory: 30000
   val_batch_size: 8
-  val_max_crops: 128
+  val_max_crops: 32
 ship:
   checkpoint: models/default/checkpoints/fusion.pt
