@@ -30,7 +30,9 @@ def nets(random_models_dir):
     from nbx_edge.nets import Nets, read_manifest
 
     precision = "int8" if "int8" in read_manifest(random_models_dir)["graphs"] else "fp32"
-    return Nets.load(random_models_dir, precision=precision)
+    # one ORT thread: several tests build the same map twice and compare bit for bit, and with two
+    # threads the encoder has been seen to give different latents for the same input (rarely)
+    return Nets.load(random_models_dir, precision=precision, threads=1)
 
 
 def _edge(nets, frames, intr, n=N_FRAMES, **kw):
