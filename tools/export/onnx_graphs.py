@@ -110,27 +110,52 @@ class SubPixelUpConv(nn.Module):
     """nearest-upsample x2 -> GroupNorm -> Conv3d 3^3 (pad 1) -> ReLU, computed at the low resolution:
     GroupNorm commutes with the upsampling (same statistics), and the 3^3 conv of an upsampled volume
     is, for each of the 8 output parities, a 2^3 conv of the low-res volume with summed taps (per axis
-    parity 0: (w0, w1 + w2) on (i-1, i); parity 1: (w0 + w1, w2) on (i, i+1)). One conv with 8x the
-    output channels over the padded input, then an interleave: 2.1-2.7x fewer MACs, no Resize."""
+    parity 0: (w0, w1 + w2) on (i-1, i); parity 1: (w0 + w1, w2) on (i, i+1)), i.e. a 2^3 conv of the
+    input padded by one voxel before (parity 0) or after (parity 1). 8 small convs and one interleave:
+    3.4x fewer MACs than the upsampled conv, no Resize. In the ONNX graph the asymmetric padding is the
+    Conv's own `pads` (set by `subpixel_pads` after tracing), so no Pad or Slice copies."""
+
+    PARITIES = [(pz, py, px) for pz in (0, 1) for py in (0, 1) for px in (0, 1)]
 
     def __init__(self, gn: nn.Module, conv: nn.Conv3d):
         super().__init__()
         self.gn = gn
         w = conv.weight.detach()
         taps = torch.tensor([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], dtype=w.dtype)  # [parity, tap, k]
-        wp = torch.einsum("adk,bel,cfm,oiklm->abcoidef", taps, taps, taps, w)
+        wp = torch.einsum("adk,bel,cfm,oiklm->abcoidef", taps, taps, taps, w)   # [pz,py,px,Co,Ci,2,2,2]
+        self.subpixel = nn.ParameterList([nn.Parameter(wp[pz, py, px].contiguous(), requires_grad=False)
+                                          for pz, py, px in self.PARITIES])
         self.c_out = w.shape[0]
-        self.weight = nn.Parameter(wp.reshape(8 * self.c_out, w.shape[1], 2, 2, 2), requires_grad=False)
 
     def forward(self, x):
-        y = torch.relu(torch.nn.functional.conv3d(self.gn(x), self.weight, padding=1))
-        b, m = y.shape[0], y.shape[-1]
-        n = m - 1
-        y = y.reshape(b, 2, 2, 2, self.c_out, m, m, m)
-        parts = [y[:, pz, py, px, :, pz:pz + n, py:py + n, px:px + n]
-                 for pz in (0, 1) for py in (0, 1) for px in (0, 1)]
-        y = torch.stack(parts, dim=1).reshape(b, 2, 2, 2, self.c_out, n, n, n)
+        g = self.gn(x)
+        if torch.onnx.is_in_onnx_export():      # symmetric pad 1 here; subpixel_pads makes it asymmetric
+            outs = [torch.nn.functional.conv3d(g, w, padding=1) for w in self.subpixel]
+        else:
+            outs = [torch.nn.functional.conv3d(torch.nn.functional.pad(g, (1 - px, px, 1 - py, py, 1 - pz, pz)), w)
+                    for (pz, py, px), w in zip(self.PARITIES, self.subpixel)]
+        y = torch.relu(torch.stack(outs, dim=1))                     # [B, 8, Co, n, n, n]
+        b, n = y.shape[0], y.shape[-1]
+        y = y.reshape(b, 2, 2, 2, self.c_out, n, n, n)
         return y.permute(0, 4, 5, 1, 6, 2, 7, 3).reshape(b, self.c_out, 2 * n, 2 * n, 2 * n)
+
+
+def subpixel_pads(graph) -> int:
+    """Give each traced SubPixelUpConv Conv (weight initializer `...subpixel.K`) the asymmetric pads of
+    its parity K: [1-pz, 1-py, 1-px, pz, py, px] (begin z,y,x then end z,y,x). Returns the count."""
+    from onnx import helper
+
+    count = 0
+    for node in graph.node:
+        if node.op_type != "Conv" or ".subpixel." not in node.input[1]:
+            continue
+        pz, py, px = SubPixelUpConv.PARITIES[int(node.input[1].rsplit(".", 1)[1])]
+        for a in list(node.attribute):
+            if a.name == "pads":
+                node.attribute.remove(a)
+        node.attribute.append(helper.make_attribute("pads", [1 - pz, 1 - py, 1 - px, pz, py, px]))
+        count += 1
+    return count
 
 
 class DecoderVolumeGraph(nn.Module):

@@ -46,7 +46,7 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
     import onnx
     import torch
 
-    from tools.export.onnx_graphs import graph_specs
+    from tools.export.onnx_graphs import graph_specs, subpixel_pads
 
     for name, (module, args, inputs, outputs, dynamic) in graph_specs(encoder, decoder, fusion).items():
         path = out_dir / f"{name}.onnx"
@@ -57,6 +57,8 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
         model = onnx.load(str(path))
         del model.graph.value_info[:]      # the tracer's intermediate shapes are partly wrong (scatter targets)
         _rows_scatter(model.graph)
+        if name == "decoder":
+            assert subpixel_pads(model.graph) == 16, "expected 2 x 8 sub-pixel convs in the decoder"
         onnx.checker.check_model(model)
         onnx.save(model, str(path))
 
