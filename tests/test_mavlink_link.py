@@ -113,6 +113,9 @@ def test_obstacle_distance_reaches_the_autopilot(tmp_path):
         time.sleep(1.2)  # the record file is rewritten every second
         rec = read_record(record)
         offset = link.timesync.offset_s
+    # The autopilot is gone: with no fresh pose nothing is sent (the autopilot times the data out).
+    time.sleep(0.6)
+    assert not pub.publish_once() and pub.skipped_stale >= 1
     od = rec["last_obstacle_distance"]
     ml = mavlink()
     assert od["frame"] == ml.MAV_FRAME_BODY_FRD and od["increment"] == 0 and od["increment_f"] == 5.0

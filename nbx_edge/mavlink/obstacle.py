@@ -35,6 +35,7 @@ class ObstacleConfig:
     step_m: float = 0.1
     band_offsets_m: list = field(default_factory=lambda: [-0.3, 0.0, 0.3])  # heights, up positive
     unknown_is_obstacle: bool = False
+    max_pose_age_s: float = 0.5  # send nothing while the newest pose is older (link lost): the autopilot times out
 
     def __post_init__(self):
         if not 1 <= self.sectors <= 72:
@@ -124,6 +125,7 @@ class ObstaclePublisher:
     def __init__(self, link, occupancy_fn, config: ObstacleConfig, T_map_ned: np.ndarray | None = None):
         self.link, self.occupancy_fn, self.config, self.T_map_ned = link, occupancy_fn, config, T_map_ned
         self.sent = 0
+        self.skipped_stale = 0
         self.compute_s = 0.0
         self.last_distances: np.ndarray | None = None
         self._stop = threading.Event()
@@ -131,7 +133,9 @@ class ObstaclePublisher:
 
     def publish_once(self) -> bool:
         t = self.link.buffer.latest_stamp  # the autopilot's clock
-        if t is None:
+        age = self.link.pose_age_s()
+        if t is None or age is None or age > self.config.max_pose_age_s:
+            self.skipped_stale += 1
             return False
         q = self.link.buffer.query(t)
         if not q.ok:
