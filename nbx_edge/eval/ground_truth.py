@@ -124,7 +124,7 @@ def build_ground_truth(seq: EvalSequence, config: GroundTruthConfig = GroundTrut
     n = config.n_samples
     for _ in range(3):  # oversample until about n_samples observed samples remain (<= 20x)
         points, normals = sample_surface(V, F, n, seed=config.seed)
-        observed = nearest_distances(points, seen) < config.trim_m
+        observed = nearest_distances(points, seen, upper_bound_m=config.trim_m) < config.trim_m
         frac = max(observed.mean(), 1e-6)
         if frac * n >= 0.9 * config.n_samples or n >= 20 * config.n_samples:
             break

@@ -41,11 +41,12 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed:
     return points, normals
 
 
-def nearest_distances(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Distance [N] from each query point [N,3] to its nearest reference point [M,3] (M > 0), KD-tree."""
+def nearest_distances(query: np.ndarray, reference: np.ndarray, upper_bound_m: float = np.inf) -> np.ndarray:
+    """Distance [N] from each query point [N,3] to its nearest reference point [M,3] (M > 0), KD-tree;
+    inf beyond upper_bound_m (much faster when most points are far)."""
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(reference).query(query, k=1, workers=-1)
+    d, _ = cKDTree(reference).query(query, k=1, workers=-1, distance_upper_bound=upper_bound_m)
     return d
 
 
