@@ -189,12 +189,37 @@ class MavlinkLink:
         return self
 
     def _run(self) -> None:
+        failures, last_error = 0, None
         while not self._stop.is_set() and not self.ended:
             try:
                 self.poll(0.1)
-            except Exception:  # keep the link alive through a malformed packet or a socket hiccup
-                log.exception("MAVLink receive loop error")
-                time.sleep(0.1)
+                failures = 0
+            except Exception as e:  # keep going through a malformed packet, a socket hiccup, an unplug
+                failures += 1
+                msg = f"{type(e).__name__}: {e}"
+                if msg != last_error:
+                    log.warning("MAVLink link %s: %s", self.conn, msg)
+                    last_error = msg
+                self._stop.wait(min(2.0, 0.1 * 2 ** min(failures, 5)))
+                if failures >= 5:
+                    self._reopen()
+
+    def _reopen(self) -> None:
+        """Open the connection again (a serial adapter that was unplugged and came back)."""
+        c = self.config
+        try:
+            self.link.close()
+        except Exception:
+            pass
+        try:
+            link = open_link(self.conn, LinkConfig(c.system_id, c.component_id, c.baud, c.heartbeat_period_s))
+        except Exception as e:  # still gone: the next failure tries again
+            log.debug("reopen of %s failed: %s", self.conn, e)
+            return
+        with self._send_lock:
+            self.link = link
+            self.heartbeat.link = link
+        log.info("MAVLink link %s reopened", self.conn)
 
     def stop(self) -> None:
         self._stop.set()
