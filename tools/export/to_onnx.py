@@ -314,8 +314,12 @@ def _cli():
         """Export fp32 and INT8 ONNX models with their manifest."""
         if calib_align not in ("redwood", "none"):
             raise typer.BadParameter("--calib-align must be 'redwood' or 'none'")
-        m = export_models(backbone, fusion, out, calib=calib, tau_occ=tau_occ, int8=not fp32_only,
-                          calib_frames=calib_frames, eval_frames=eval_frames, calib_align=calib_align)
+        try:
+            m = export_models(backbone, fusion, out, calib=calib, tau_occ=tau_occ, int8=not fp32_only,
+                              calib_frames=calib_frames, eval_frames=eval_frames, calib_align=calib_align)
+        except (FileNotFoundError, ValueError) as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
         print(json.dumps({k: m[k] for k in m if k in ("int8", "fp32_vs_torch_max_abs_logit", "graphs")}, indent=2))
 
     app()
