@@ -172,12 +172,13 @@ class PoseDecoder:
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5):
             self.rejected["not_finite"] += 1
             return None
-        if self._reset_counter is not None and msg.reset_counter != self._reset_counter:
-            self._discontinuity()
-        self._reset_counter = msg.reset_counter
+        epoch = self.epoch
         t = self._stamp("ODOMETRY", msg.time_usec * 1e-6, receive_s)
-        if t is None:
+        if t is None:  # a late message's old reset_counter is no reset
             return None
+        if self._reset_counter is not None and msg.reset_counter != self._reset_counter and self.epoch == epoch:
+            self._discontinuity()  # (a reboot that also restarts the counter is one discontinuity)
+        self._reset_counter = msg.reset_counter
         q = q / np.linalg.norm(q)
         self.buffer.add_pose(t, p, q, self.epoch)
         return self._event(t, p, q, "ODOMETRY")
