@@ -257,7 +257,11 @@ class Runner:
         if abs(frame.depth_scale_m * self.edge.config.depth_units_per_m - 1.0) > 1e-6:
             depth = depth.astype(np.float32) * np.float32(frame.depth_scale_m)
         t0 = time.perf_counter()
-        self.edge.integrate(depth, T_map_cam, intr, stamp=frame.stamp_s)
+        try:
+            self.edge.integrate(depth, T_map_cam, intr, stamp=frame.stamp_s)
+        except ValueError as e:  # refused by the map (e.g. a diverged pose far outside the lattice): unchanged
+            self._drop("bad_frame", str(e))
+            return
         dt = time.perf_counter() - t0
         self.integrate_s.append(dt)
         self.frame_age_s.append(time.monotonic() - frame.stamp_s)
