@@ -200,3 +200,24 @@ def test_run_drops_untrustworthy_frames_and_recovers(tmp_path, edge):
     assert np.any((used_ft > K_RESET * DT) & (used_ft < K_LOSS * DT))
     assert np.any((used_ft > K_BACK * DT) & (used_ft < K_REBOOT * DT))
     assert np.any(used_ft > K_REBOOT * DT + 0.3)
+
+
+def _diverging_poses(inj, t0):
+    """An estimator that diverges for 1 s (3000 km away: outside the voxel lattice), then recovers."""
+    inj.heartbeat()
+    for k in range(250):
+        sleep_until(t0 + k * DT)
+        far = 1.0 <= k * DT < 2.0
+        reset = int(k * DT >= 1.0) + int(k * DT >= 2.0)
+        inj.odometry(OFFSET_S + k * DT, [3e6, 0.0, -1.5] if far else truth(k * DT), reset=reset)
+
+
+def test_run_survives_a_diverged_estimate(tmp_path, edge):
+    ft = [0.25 * i for i in range(1, 19)]
+    summary, runner, t0 = run_with_injector(tmp_path, edge, _diverging_poses, ft, duration_s=6.0)
+    dropped = summary["frames_dropped"]
+    print("diverged-estimate run:", summary["frames"], dropped)
+    far = [f for f in ft if 1.0 < f < 2.0]
+    assert dropped.get("bad_frame", 0) >= len(far) - 1  # refused by the map, counted, not fatal
+    used = np.array([s - t0 for _, s, _ in runner.poses_used])
+    assert np.any(used > 2.2) and np.any(used < 1.0)  # mapping before and after
