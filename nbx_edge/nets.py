@@ -55,9 +55,14 @@ def read_manifest(model_dir: Path) -> dict:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ModelError(f"{path}: invalid JSON ({e})") from None
+    if not isinstance(manifest, dict):
+        raise ModelError(f"{path}: the manifest must be a JSON object, got {type(manifest).__name__}")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path}: format_version {manifest.get('format_version')!r}, "
                          f"this runtime reads {FORMAT_VERSION}")
+    for key in ("graphs", "files", "config"):
+        if not isinstance(manifest.get(key), dict):
+            raise ModelError(f"{path}: no {key!r} object in the manifest (re-export the models)")
     return manifest
 
 
@@ -233,7 +238,10 @@ class Nets:
             raise ValueError(f"threads must be >= 1, got {threads}")
         model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
         manifest = read_manifest(model_dir)
-        files = manifest["graphs"][precision]
+        files = manifest["graphs"].get(precision)
+        if not isinstance(files, dict) or not all(g in files for g in GRAPHS):
+            raise ModelError(f"{model_dir / MANIFEST_NAME}: no complete {precision!r} graph set {GRAPHS} "
+                             f"(precisions listed: {sorted(manifest['graphs'])})")
         if verify:
             verify_files(model_dir, manifest, [files[g] for g in GRAPHS])
         so = ort.SessionOptions()
