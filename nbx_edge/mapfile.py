@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import struct
 import tempfile
@@ -106,6 +107,9 @@ def load(path) -> tuple[dict, dict[str, np.ndarray]]:
         meta, entries = header["meta"], header["arrays"]
     except (ValueError, KeyError, TypeError) as e:
         raise MapFileError(f"{path}: unreadable header ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(entries, list) or not all(
+            isinstance(e, dict) and isinstance(e.get("name"), str) for e in entries):
+        raise MapFileError(f"{path}: unreadable header (meta must be an object, arrays a list of named entries)")
     data = memoryview(body)[head + hlen:]
     arrays = {}
     for e in entries:
@@ -117,7 +121,7 @@ def load(path) -> tuple[dict, dict[str, np.ndarray]]:
             raise MapFileError(f"{path}: bad array entry {e!r} ({ex})") from None
         if dtype is None:
             raise MapFileError(f"{path}: array {e.get('name')!r} has unsupported dtype {e['dtype']!r}")
-        if any(s < 0 for s in shape) or int(np.prod(shape)) * dtype.itemsize != nbytes \
+        if any(s < 0 for s in shape) or math.prod(shape) * dtype.itemsize != nbytes \
                 or off < 0 or off + nbytes > len(data):
             raise MapFileError(f"{path}: array {e['name']!r} is out of bounds or inconsistent")
         arrays[e["name"]] = np.frombuffer(data[off: off + nbytes], dtype=dtype).reshape(shape).copy()
