@@ -357,6 +357,8 @@ class Edge:
         from nbx_edge import mapfile
 
         meta, arrays = mapfile.load(path)
+        if not isinstance(meta.get("config"), dict):
+            raise mapfile.MapFileError(f"{path}: not a map written by Edge.save (no config in its meta)")
         edge = cls(EdgeConfig.from_dict(meta["config"]), models=models)
         edge._restore(arrays)
         edge._frames = int(meta.get("frames", 0))
