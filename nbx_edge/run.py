@@ -97,6 +97,24 @@ class LoopConfig:
     status_period_s: float = 0.5
 
 
+ZERO_ALLOWED = {"system_id", "replay_rate_hz", "pose_wait_s", "width", "height", "angle_offset_deg"}
+
+
+def _check_numbers(section: str, obj) -> None:
+    """Numeric fields (defaults int/float) must be finite numbers; rates, times, counts > 0
+    (>= 0 for ZERO_ALLOWED); ConfigError naming section.key otherwise."""
+    for f in dataclasses.fields(obj):
+        if isinstance(f.default, bool) or not isinstance(f.default, (int, float)):
+            continue
+        v = getattr(obj, f.name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{section}.{f.name} must be a finite number, got {v!r}")
+        if f.name == "angle_offset_deg":
+            continue
+        if v < 0 or (v == 0 and f.name not in ZERO_ALLOWED):
+            raise ConfigError(f"{section}.{f.name} must be {'>= 0' if f.name in ZERO_ALLOWED else '> 0'}, got {v!r}")
+
+
 @dataclass
 class RunConfig:
     edge: EdgeConfig = field(default_factory=EdgeConfig)
@@ -128,6 +146,7 @@ class RunConfig:
                 kw[name] = typ(**sect)
             except (TypeError, ValueError) as e:
                 raise ConfigError(f"section {name!r}: {e}") from None
+            _check_numbers(name, kw[name])
         return cls(**kw)
 
     @classmethod
