@@ -118,3 +118,21 @@ def test_int8_agreement_on_golden_crops(fp32, golden_int8_dir, golden):
           f"max |logit err| {np.abs(out['fp32'] - out['int8']).max():.4f}")
     assert agree_tau >= 0.97
     assert agree_half >= 0.90
+
+
+def test_batched_frame_encode_is_deterministic(golden_models_dir, golden_dir, golden):
+    """A whole real frame (all its crops, many points per pooling cell) at 2 intra-op threads: every
+    run equals torch's batched encoder (which reproduces the reference batch exactly). Guards against
+    racy scatter reductions (ORT's ScatterND max/add races on duplicate indices)."""
+    import torch
+
+    from tools.export import calib, nets_torch as nt
+
+    fc = calib.crops_of_frame(golden["f2_points_world"])
+    encoder, _ = nt.load_backbone(golden_dir / "backbone_random.pt")
+    with torch.no_grad():
+        ref = encoder(*(torch.from_numpy(a) for a in (fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi))).numpy()
+    nets = rt.Nets.load(golden_models_dir, "fp32", threads=2)
+    for _ in range(8):
+        lat = nets.encode(fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi)
+        assert _maxerr(lat, ref) <= 5e-5

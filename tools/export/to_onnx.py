@@ -56,19 +56,20 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
                               dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
         model = onnx.load(str(path))
         del model.graph.value_info[:]      # the tracer's intermediate shapes are partly wrong (scatter targets)
-        _rows_scatter(model.graph)
+        _unwrap_scatters(model.graph)
         if name == "decoder":
             assert subpixel_pads(model.graph) == 16, "expected 2 x 8 sub-pixel convs in the decoder"
         onnx.checker.check_model(model)
         onnx.save(model, str(path))
 
 
-def _rows_scatter(graph) -> None:
-    """Rewrite the tracer's row scatters `ScatterElements(data, expand(index[:, None]), src)` (each
-    wrapped in Ifs for an empty index) as `ScatterND(data, index[:, None], src)` with the same
-    reduction: one 32-float row per point instead of 32 element-wise updates (~10x faster in ORT)."""
-    from onnx import helper
+def _unwrap_scatters(graph) -> None:
+    """Drop the Ifs the tracer wraps around each `ScatterElements` (an empty-index guard whose else
+    branch copies data, indices and updates through Identity nodes on every call).
 
+    ScatterElements stays: ORT's ScatterND with a reduction is ~7x faster but races between
+    intra-op threads on duplicate indices (wrong per-cell maxima at 2 threads; see
+    tests/test_nets_golden.py::test_batched_frame_encode_is_deterministic)."""
     nodes = list(graph.node)
     producer = {o: n for n in nodes for o in n.output}
 
@@ -80,25 +81,17 @@ def _rows_scatter(graph) -> None:
                     out |= refs(m)
         return out
 
-    drop, new = set(), {}
+    drop = set()
     for n in nodes:
-        if n.op_type != "ScatterElements":
+        wrap = producer.get(n.input[0]) if n.op_type == "ScatterElements" else None
+        if wrap is None or wrap.op_type != "If":
             continue
-        ins = list(n.input)
-        out_name = n.output[0]
-        wrap = producer.get(ins[0])
-        if wrap is not None and wrap.op_type == "If":        # inputs routed through If(else: Identity)
-            else_g = next(a.g for a in wrap.attribute if a.name == "else_branch")
-            ins = [m.input[0] for m in else_g.node]
-            unwrap = next(m for m in nodes if m.op_type == "If" and out_name in refs(m) and m is not wrap)
-            drop |= {id(wrap), id(unwrap)}
-            out_name = unwrap.output[0]
-        expand = producer[ins[1]]
-        assert expand.op_type == "Expand", expand.op_type
-        reduction = next(a.s.decode() for a in n.attribute if a.name == "reduction")
-        new[id(n)] = helper.make_node("ScatterND", [ins[0], expand.input[0], ins[2]], [out_name],
-                                      reduction=reduction, name=n.name + "_rows")
-    kept = [new.get(id(n), n) for n in nodes if id(n) not in drop]
+        else_g = next(a.g for a in wrap.attribute if a.name == "else_branch")
+        unwrap = next(m for m in nodes if m.op_type == "If" and n.output[0] in refs(m) and m is not wrap)
+        n.input[:] = [m.input[0] for m in else_g.node]
+        n.output[0] = unwrap.output[0]
+        drop |= {id(wrap), id(unwrap)}
+    kept = [n for n in nodes if id(n) not in drop]
     needed = {o.name for o in graph.output}                  # dead-code elimination, back to front
     live = []
     for n in reversed(kept):
