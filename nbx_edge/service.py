@@ -25,6 +25,7 @@ import base64
 import ipaddress
 import json
 import logging
+import math
 import os
 import socket
 import socketserver
@@ -86,7 +87,7 @@ def decode_array(obj, name: str) -> np.ndarray:
         return np.frombuffer(raw, dtype=dt).reshape(shape).astype(dt.newbyteorder("="))
     try:
         return np.asarray(obj, dtype=np.float64)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, OverflowError):
         raise BadRequest(f"{name}: not an array of numbers") from None
 
 
@@ -138,7 +139,13 @@ def recv_message(sock: socket.socket, max_bytes: int = MAX_MESSAGE_BYTES):
     (n,) = _LEN.unpack(head)
     if n == 0 or n > max_bytes:
         raise OverflowError(f"message length {n} outside 1..{max_bytes}")
-    return json.loads(_recv_exact(sock, n))
+    body = _recv_exact(sock, n)
+    if body is None:
+        raise ConnectionError("connection closed inside a message")
+    msg = json.loads(body)
+    if msg is None:  # None means end of stream to the caller: a JSON null is no message
+        raise json.JSONDecodeError("a message must not be null", body.decode(), 0)
+    return msg
 
 
 # -- addresses ----------------------------------------------------------------------------------
@@ -179,7 +186,7 @@ class _Handler(socketserver.BaseRequestHandler):
             except OverflowError as e:
                 send_message(sock, {"id": None, "error": {"code": "too_large", "message": str(e)}})
                 return
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:  # (nested too deep)
                 send_message(sock, {"id": None, "error": {"code": "bad_request", "message": f"not JSON: {e}"}})
                 continue
             except (ConnectionError, OSError):
@@ -247,7 +254,11 @@ class QueryService:
     @staticmethod
     def _options(params: dict) -> dict:
         radius = params.get("radius", 0.0)
-        if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not np.isfinite(radius) or radius < 0:
+        try:  # an integer too large for a float is no radius either
+            bad = isinstance(radius, bool) or not isinstance(radius, (int, float)) or not math.isfinite(radius)
+        except OverflowError:
+            bad = True
+        if bad or radius < 0:
             raise BadRequest(f"radius must be a finite number >= 0, got {radius!r}")
         uif = params.get("unknown_is_free", False)
         if not isinstance(uif, bool):
