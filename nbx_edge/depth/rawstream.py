@@ -68,6 +68,8 @@ class HeaderError(ValueError):
 
 def parse_header(buf: bytes) -> dict:
     """Fields of a 64-byte header; HeaderError naming the bad field."""
+    if len(buf) < HEADER_BYTES:
+        raise HeaderError(f"header needs {HEADER_BYTES} bytes, got {len(buf)}")
     (magic, version, header_bytes, w, h, fmt, seq, stamp_ns, scale, fx, fy, cx, cy, payload) = HEADER.unpack(buf[:HEADER_BYTES])
     if magic != MAGIC:
         raise HeaderError(f"bad magic {magic!r}, expected {MAGIC!r}")
