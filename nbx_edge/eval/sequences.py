@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import islice
 
 import numpy as np
 
@@ -62,9 +63,10 @@ def sim_sequence(seed: int, n_frames: int = 300, frame_rate_hz: float = 5.0, kin
     if n_frames <= 0:
         raise ValueError(f"n_frames must be positive, got {n_frames}")
     scene = make_scene(seed, kind=kind)
-    flight = make_flight(scene, seed, duration_s=n_frames / frame_rate_hz, camera_rate_hz=frame_rate_hz)
+    # Very short flights have no room to manoeuvre: fly at least 10 s and keep the first n_frames.
+    flight = make_flight(scene, seed, duration_s=max(n_frames / frame_rate_hz, 10.0), camera_rate_hz=frame_rate_hz)
     camera = DepthCamera(seed=seed)
-    frames = list(simulate_frames(scene, flight, camera))[:n_frames]
+    frames = list(islice(simulate_frames(scene, flight, camera), n_frames))
     return EvalSequence(
         name=f"sim:{kind}:{seed}", frame_ids=[f.frame_id for f in frames], depth_mm=[f.depth_mm for f in frames],
         T_world_cam=np.stack([f.T_world_cam for f in frames]), intrinsics=camera.intrinsics, up_axis=2,
