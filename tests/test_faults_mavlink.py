@@ -116,6 +116,12 @@ def test_reset_reboot_and_link_loss_in_the_buffer():
         _drain(link, 0.3)
         assert b.query(20.0 + 0.02 * 115).reason == pb.GAP
         assert b.query(20.0 + 0.02 * 145).ok
+        # The boot clock jumps 10 s ahead (a time jump): no pose is made up for the jump.
+        for k in range(160, 170):
+            t = 30.0 + 0.02 * k
+            inj.odometry(t, truth(t) + jump, reset=1)
+        _drain(link, 0.2)
+        assert b.query(25.0).reason == pb.GAP and b.query(30.0 + 0.02 * 165).ok
         # Autopilot reboot: the boot clock restarts at 0.3 s (time_boot_ms goes back) and so does
         # reset_counter: one discontinuity, not two.
         for k in range(50):
