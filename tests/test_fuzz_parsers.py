@@ -246,3 +246,27 @@ def test_service_socket_survives_garbage_messages(service, msgs):
         assert recv_message(s)["result"] == "pong"  # the connection is still usable
     finally:
         s.close()
+
+
+def test_oversized_requests_are_refused_and_the_service_keeps_serving(service):
+    from nbx_edge.service import encode_array, recv_message
+
+    out = service.answer({"id": 1, "method": "occupancy", "params": {"points": encode_array(np.zeros((10_001, 3)))}})
+    assert out["error"]["code"] == "bad_request" and "more than 10000 points" in out["error"]["message"]
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(20)
+    s.connect(service.target)
+    try:
+        s.sendall(struct.pack(">I", service.max_message_bytes + 1))  # announced, never sent
+        assert recv_message(s)["error"]["code"] == "too_large"
+        assert s.recv(1) == b""  # that connection is closed ...
+    finally:
+        s.close()
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)  # ... the service is not
+    s.settimeout(20)
+    s.connect(service.target)
+    try:
+        s.sendall(struct.pack(">I", 27) + b'{"id": 2, "method": "ping"}')
+        assert recv_message(s)["result"] == "pong"
+    finally:
+        s.close()
