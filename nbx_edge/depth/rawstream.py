@@ -87,6 +87,8 @@ def parse_header(buf: bytes) -> dict:
         raise HeaderError(f"depth_scale_m must be positive, got {scale}")
     intr = None
     if fx > 0 and fy > 0:
+        if not all(np.isfinite(v) for v in (fx, fy, cx, cy)):
+            raise HeaderError(f"intrinsics must be finite, got fx={fx} fy={fy} cx={cx} cy={cy}")
         intr = Intrinsics(w, h, float(fx), float(fy), float(cx), float(cy))
     return dict(header_bytes=header_bytes, width=w, height=h, sequence=seq, stamp_ns=stamp_ns,
                 depth_scale_m=float(scale), intrinsics=intr, payload_bytes=payload)
