@@ -200,3 +200,29 @@ def test_run_keeps_mapping_through_depth_faults(tmp_path, edge):
     assert summary["frames"] >= counts["good"] + 2 - 2  # a loaded machine may drop a frame for pose age
     used = sorted(s - t0 for _, s, _ in runner.poses_used)
     assert used and used[-1] > 0.3 * 15  # mapping resumed after the camera came back
+
+
+@pytest.mark.parametrize("offset", [36, 40, 44, 48])  # fx, fy, cx, cy
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_intrinsics_in_a_header_are_refused(offset, value):
+    """A NaN principal point would turn every pixel into a NaN point (and NaN into voxel keys)."""
+    import struct
+
+    from nbx_edge.depth import rawstream as rs
+
+    buf = bytearray(rs.pack_frame(small_depth(0), 1, 0.001, SMALL, 1))
+    struct.pack_into("<f", buf, offset, value)
+    if offset in (36, 40) and value != value:  # NaN focal length: "no intrinsics", the configured ones
+        assert rs.parse_header(bytes(buf[:64]))["intrinsics"] is None
+        return
+    with pytest.raises(rs.HeaderError, match="intrinsics"):
+        rs.parse_header(bytes(buf[:64]))
+
+
+def test_non_finite_intrinsics_are_refused():
+    from nbx_edge.intrinsics import Intrinsics
+
+    for bad in ({"cx": float("nan")}, {"cy": float("inf")}, {"fx": float("inf")}):
+        kw = dict(width=64, height=48, fx=52.5, fy=52.5, cx=31.5, cy=23.5) | bad
+        with pytest.raises(ValueError, match="finite"):
+            Intrinsics(**kw)
