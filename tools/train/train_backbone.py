@@ -91,8 +91,8 @@ def validate(model: Backbone, valset: CropSet, rt: common.Runtime, thresholds: l
             per_crop.append(common.iou_counts(lu[b], ou[b], thresholds))
     out = {"val_crops": n, "val_bce": bce_sum / max(1, n * valset.cfg.n_queries)}
     per_crop = np.stack(per_crop) if per_crop else np.zeros((0, len(thresholds), 3))
-    has = per_crop[:, 0, 1] > 0
     for i, t in enumerate(thresholds):
+        has = per_crop[:, i, 1] > 0   # crops with an occupied label or prediction at this threshold
         out[f"iou@{t:g}"] = counts[i, 0] / max(1.0, counts[i, 1])
         out[f"miou@{t:g}"] = float(np.mean(per_crop[has, i, 0] / per_crop[has, i, 1])) if has.any() else 0.0
     best = max(thresholds, key=lambda t: out[f"iou@{t:g}"])
