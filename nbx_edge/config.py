@@ -60,6 +60,9 @@ class EdgeConfig:
     #                                      fraction of the frame's sampled points
     carve_free_space: bool = True  # allocate voxels crossed by sensor rays as observed free space
     decode_max_voxels_per_frame: int = 0  # 0: decode every dirty voxel each frame; else a budget
+    # Memory bound for long flights: evicted voxels are dropped and become unknown, never free.
+    max_voxels: int = 0  # 0: no bound; else at most this many voxels after each frame (farthest go first)
+    map_radius_m: float = 0.0  # 0: no bound; else voxels whose centre is farther from the sensor are dropped
     # Occupancy.
     tau_occ: float | None = None  # a query node is free if P_occ < tau_occ; None: the models' value
     # Models.
@@ -110,6 +113,9 @@ class EdgeConfig:
         if not isinstance(self.decode_max_voxels_per_frame, int) or self.decode_max_voxels_per_frame < 0:
             raise ConfigError("decode_max_voxels_per_frame must be a non-negative integer, "
                               f"got {self.decode_max_voxels_per_frame!r}")
+        if not isinstance(self.max_voxels, int) or isinstance(self.max_voxels, bool) or self.max_voxels < 0:
+            raise ConfigError(f"max_voxels must be a non-negative integer (0: no bound), got {self.max_voxels!r}")
+        _check_range("map_radius_m", self.map_radius_m, 0.0, 1e5)
         if self.tau_occ is not None:
             _check_range("tau_occ", self.tau_occ, 0.0, 1.0, low_open=True, high_open=True)
         if self.model_dir is not None and not isinstance(self.model_dir, str):
@@ -159,7 +165,7 @@ class EdgeConfig:
         if unknown:
             raise ConfigError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}")
         for name in ("voxel_size_m", "input_size_m", "depth_min_m", "depth_max_m", "depth_units_per_m",
-                     "sampling_ratio", "voxel_update_threshold"):
+                     "sampling_ratio", "voxel_update_threshold", "map_radius_m"):
             if name in d and isinstance(d[name], int) and not isinstance(d[name], bool):
                 d[name] = float(d[name])
         return cls(**d)

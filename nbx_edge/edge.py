@@ -71,6 +71,7 @@ class Edge:
         self._points = 0
         self._voxels_encoded_total = 0
         self._voxels_decoded_total = 0
+        self._voxels_evicted_total = 0
         self._last_stamp = None
         # every stage key exists from the start, so stats() can read them while a frame runs
         self._time_s = defaultdict(float, {k: 0.0 for k in STAGES})
@@ -185,12 +186,37 @@ class Edge:
             self._tick("encode", t0)
         decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame, hit_slots=hit_slots,
                                      observed_slots=carve_slots, encoded_slots=enc_slots)
+        self._evict(sensor_net)
         self._frames += 1
         self._points += int(pts.shape[0])
         self._voxels_encoded_total += int(keys.shape[0])
         self._last_stamp = stamp
         return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
+
+    def _evict(self, sensor_net: np.ndarray) -> int:
+        """Memory bound (writer side): drop voxels whose centre is beyond map_radius_m of the sensor
+        (checked once the farthest is a voxel beyond it), then, above max_voxels, the farthest down
+        to 90% of it. Dropped voxels leave the map: unknown, never free. Returns how many."""
+        cfg, m = self.config, self.map
+        if not m.n_slots or not (cfg.map_radius_m or (cfg.max_voxels and m.n_slots > cfg.max_voxels)):
+            return 0
+        centres = (geo.unpack_keys(m.slot_keys[: m.n_slots]) + 0.5) * cfg.voxel_size_m + self._origin
+        dist = np.linalg.norm(centres - np.asarray(sensor_net, np.float64), axis=1)
+        keep = np.ones(m.n_slots, np.bool_)
+        if cfg.map_radius_m and dist.max() > cfg.map_radius_m + cfg.voxel_size_m:
+            keep = dist <= cfg.map_radius_m
+        if cfg.max_voxels and np.count_nonzero(keep) > cfg.max_voxels:
+            order = np.argsort(np.where(keep, dist, np.inf), kind="stable")
+            keep[:] = False
+            keep[order[: max(1, int(0.9 * cfg.max_voxels))]] = True
+        dropped = m.n_slots - int(np.count_nonzero(keep))
+        if dropped:
+            compact = m.compacted(keep)
+            with self._query_lock:
+                self.map = compact
+            self._voxels_evicted_total += dropped
+        return dropped
 
     def flush(self) -> int:
         """Decode every dirty voxel and publish: all integrated data is visible to queries."""
@@ -426,7 +452,8 @@ class Edge:
         return {
             "frames": self._frames, "points_integrated": self._points,
             "voxels_encoded_total": self._voxels_encoded_total,
-            "voxels_decoded_total": self._voxels_decoded_total, **counts,
+            "voxels_decoded_total": self._voxels_decoded_total,
+            "voxels_evicted_total": self._voxels_evicted_total, **counts,
             "map_bytes": nbytes, "bytes_per_encoded_voxel": self.map.bytes_per_encoded_voxel(),
             "tau_occ": self.tau_occ, "last_stamp": self._last_stamp,
             "stage_ms_total": {k: 1e3 * v for k, v in self._time_s.items()},

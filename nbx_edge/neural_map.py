@@ -267,6 +267,30 @@ class NeuralMap:
                         empty if observed_slots is None else np.asarray(observed_slots, np.int64),
                         empty if encoded_slots is None else np.asarray(encoded_slots, np.int64))
 
+    # --- eviction (memory bound) ------------------------------------------------------------
+    def compacted(self, keep: np.ndarray) -> "NeuralMap":
+        """A new map with only the slots where keep [n_slots] is True, same capacities and order.
+        Dropped voxels are absent from it (unknown). Reads this map only: build it on the writer
+        side, then swap it in under the query lock."""
+        s = np.flatnonzero(keep[: self.n_slots])
+        d_old = self.dense[s]
+        keep_d = np.zeros(self.n_dense, np.bool_)
+        keep_d[d_old[d_old >= 0]] = True
+        d = np.flatnonzero(keep_d)
+        remap = np.full(max(self.n_dense, 1), -1, np.int32)
+        remap[d] = np.arange(d.shape[0], dtype=np.int32)
+        out = NeuralMap(self.n, self.slot_keys.shape[0], self.dense_keys.shape[0], self.band_nodes)
+        k, kd = s.shape[0], d.shape[0]
+        for name in ("slot_keys", "qstate", "hit"):
+            np.take(getattr(self, name), s, axis=0, out=getattr(out, name)[:k])
+        out.dense[:k] = np.where(d_old >= 0, remap[np.maximum(d_old, 0)], -1)
+        for name in ("dense_keys", "latent_sum", "count", "dirty", "logits", "block_max", "voxel_max", "raw_ext",
+                     "has_raw"):
+            np.take(getattr(self, name), d, axis=0, out=getattr(out, name)[:kd])
+        out.n_slots, out.n_dense = k, kd
+        out.table_keys, out.table_slots = _rehash(out.slot_keys, k, self.table_keys.shape[0])
+        return out
+
     # --- introspection --------------------------------------------------------------------------
     def state_counts(self) -> dict:
         q = self.qstate[: self.n_slots]

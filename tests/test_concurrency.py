@@ -1,7 +1,8 @@
 """Concurrency: planner threads in process and planner processes' socket clients hammer queries
 while one thread integrates. No exception, and no torn answer: every answer equals the map after
 some whole number of frames (computed beforehand on a twin map), and per caller the map only
-moves forward."""
+moves forward. With the memory bound on, each frame is published whole and then its eviction step
+is applied in one swap: the answers are one of those whole states."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 import nbx_edge
 from nbx_edge.frames import R_BODY_CAM_FORWARD, make_transform
@@ -16,7 +18,7 @@ from nbx_edge.service import QueryService
 
 from fault_helpers import SMALL, make_edge, small_depth
 
-N_FRAMES = 5
+N_FRAMES = 4
 
 
 def _frames():
@@ -40,17 +42,27 @@ def _answers(q, pts, segs, dirs):
             q.ray_ranges(np.array([0.5, 0.5, -1.5]), dirs, 4.0)[0].tobytes()}
 
 
-def test_threads_and_socket_clients_during_integration(tmp_path):
+@pytest.mark.parametrize("bound", [{}, {"max_voxels": 10}], ids=["unbounded", "evicting"])
+def test_threads_and_socket_clients_during_integration(tmp_path, bound):
+    """(evicting: the memory bound drops voxels during the run: same guarantees.)"""
     frames = _frames()
     pts, segs, dirs = _probes()
-    ref = make_edge()
+    ref = make_edge(**bound)
     states = [_answers(ref, pts, segs, dirs)]
     for depth, T in frames:
+        # a frame is published whole, then the memory bound is applied (a second whole state)
+        ref.config.max_voxels = 0
         ref.integrate(depth, T, SMALL)
         states.append(_answers(ref, pts, segs, dirs))
+        if bound:
+            ref.config.max_voxels = bound["max_voxels"]
+            ref._evict((ref.config.network_from_map @ T)[:3, 3])
+            states.append(_answers(ref, pts, segs, dirs))
     assert len({s["occ"] for s in states}) >= 3  # the frames do change what queries see
 
-    edge = make_edge()
+    if bound:
+        assert ref.stats()["voxels_evicted_total"] > 0
+    edge = make_edge(**bound)
     svc = QueryService(edge, f"unix:{tmp_path / 'q.sock'}").start()
     done = threading.Event()
     errors, seen, latency = [], {}, []

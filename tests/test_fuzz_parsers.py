@@ -53,7 +53,8 @@ def test_header_parser(fields, small_side, tail):
         return
     assert 1 <= h["width"] <= rs.MAX_SIDE and 1 <= h["height"] <= rs.MAX_SIDE
     assert h["payload_bytes"] == h["width"] * h["height"] * 2 and h["depth_scale_m"] > 0
-    assert h["intrinsics"] is None or (h["intrinsics"].fx > 0 and h["intrinsics"].fy > 0)
+    k = h["intrinsics"]
+    assert k is None or (k.fx > 0 and k.fy > 0 and np.all(np.isfinite([k.fx, k.fy, k.cx, k.cy])))
 
 
 @settings(FUZZ, max_examples=50)
