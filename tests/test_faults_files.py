@@ -156,6 +156,8 @@ def _ro_mount(tmp_path, size="4m"):
 def test_save_onto_a_read_only_directory_keeps_the_previous_map(saved_map, tmp_path):
     edge, good = saved_map
     mnt = _ro_mount(tmp_path)
+    if mnt is None and os.geteuid() == 0:
+        pytest.skip("root without mount(8): a read-only directory cannot be made here")
     target_dir = mnt if mnt is not None else tmp_path / "ro"
     target_dir.mkdir(exist_ok=True)
     try:
