@@ -1,4 +1,4 @@
-"""The .nbxmap file: versioned, checksummed, pickle-free container of a map's arrays.
+"""The map file (map.nbx): versioned, checksummed, pickle-free container of a map's arrays.
 
 Layout (little endian):
     magic  b"NBXEMAP\\n"                  8 bytes
