@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from nbx_edge.config import REDWOOD_T_NET_WORLD
+
 REDWOOD_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "redwood_apartment_13k"
 # Redwood camera-to-world poses -> y-up network frame (golden/README.md, define_align_matrix).
-REDWOOD_ALIGN = np.array([[0.842452397, -0.309026227, 0.44133519, 0.0],
-                          [0.0, -0.819152044, -0.573576436, 2.7],
-                          [0.538770785, 0.483210844, -0.690096603, 0.0],
-                          [0.0, 0.0, 0.0, 1.0]])
+REDWOOD_ALIGN = np.array(REDWOOD_T_NET_WORLD, dtype=np.float64)
 PRIMESENSE = (525.0, 525.0, 319.5, 239.5)
 
 
