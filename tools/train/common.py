@@ -140,6 +140,11 @@ def rng_state(rng: np.random.Generator) -> dict:
     return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
 
 
+def with_rng(state: dict, rng) -> dict:
+    """The training state plus the sampling RNG's state, as saved in checkpoints."""
+    return {**state, "rng": rng_state(rng)}
+
+
 def set_rng_state(rng: np.random.Generator, state: dict) -> None:
     rng.bit_generator.state = state["numpy"]
     torch.set_rng_state(state["torch"])

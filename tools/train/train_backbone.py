@@ -178,7 +178,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         if res["iou_best"] > state["best_iou"]:
             state["best_iou"], state["tau_occ"] = res["iou_best"], res["tau_occ"]
             state["best_step"] = state["step"]
-            save(out / "best.pt", model, optimizer, _with_rng(state, rng))
+            save(out / "best.pt", model, optimizer, common.with_rng(state, rng))
         state["last_val"], state["last_val_step"] = res, state["step"]
         common.plot_curves(out / "train.csv", out / "val.csv", out / "curves.png", "loss",
                            ["iou_best", "iou@0.5", "miou@0.5", "val_bce"], "backbone (stage 1)")
@@ -219,7 +219,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         if state["step"] % int(tc.get("val_every", 250)) == 0:
             run_val()
         if rt.is_main and state["step"] % int(tc.get("ckpt_every", 250)) == 0:
-            save(out / "last.pt", model, optimizer, _with_rng(state, rng))
+            save(out / "last.pt", model, optimizer, common.with_rng(state, rng))
         if state["step"] % int(tc.get("refresh_every", 500)) == 0:
             trainset.refresh()
     bar.close()
@@ -227,15 +227,11 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
     if rt.is_main:
         if state.get("last_val_step") != state["step"]:
             run_val()
-        save(out / "last.pt", model, optimizer, _with_rng(state, rng))
+        save(out / "last.pt", model, optimizer, common.with_rng(state, rng))
         print(f"backbone: step {state['step']}, {state['crops_seen']} crops, {state['wall_s'] / 60:.1f} min total, "
               f"best val IoU {state['best_iou']:.4f} at tau {state['tau_occ']} -> {out}")
     common.shutdown(rt)
     return state
-
-
-def _with_rng(state: dict, rng: np.random.Generator) -> dict:
-    return {**state, "rng": common.rng_state(rng)}
 
 
 if __name__ == "__main__":

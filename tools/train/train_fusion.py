@@ -181,7 +181,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         vlog.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], **res)
         if res["l_rec"] < state["best_l_rec"]:
             state["best_l_rec"], state["best_step"] = res["l_rec"], state["step"]
-            save(out / "best.pt", fusion, optimizer, _with_rng(state, rng))
+            save(out / "best.pt", fusion, optimizer, common.with_rng(state, rng))
         state["last_val"], state["last_val_step"] = res, state["step"]
         common.plot_curves(out / "train.csv", out / "val.csv", out / "curves.png", "loss",
                            ["l_rec", "l_rec_mean", "l_fea", "l_fea_mean"], "fusion (stage 2)")
@@ -229,7 +229,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         if state["step"] % int(tc.get("val_every", 100)) == 0:
             run_val()
         if rt.is_main and state["step"] % int(tc.get("ckpt_every", 100)) == 0:
-            save(out / "last.pt", fusion, optimizer, _with_rng(state, rng))
+            save(out / "last.pt", fusion, optimizer, common.with_rng(state, rng))
         if state["step"] % int(tc.get("refresh_every", 200)) == 0:
             trainset.refresh()
     bar.close()
@@ -237,15 +237,11 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
     if rt.is_main:
         if state.get("last_val_step") != state["step"]:
             run_val()
-        save(out / "last.pt", fusion, optimizer, _with_rng(state, rng))
+        save(out / "last.pt", fusion, optimizer, common.with_rng(state, rng))
         print(f"fusion: step {state['step']}, {state['crops_seen']} crops, {state['wall_s'] / 60:.1f} min total, "
               f"best val L_rec {state['best_l_rec']:.4f} -> {out}")
     common.shutdown(rt)
     return state
-
-
-def _with_rng(state: dict, rng: np.random.Generator) -> dict:
-    return {**state, "rng": common.rng_state(rng)}
 
 
 if __name__ == "__main__":
