@@ -4,12 +4,14 @@ All arrays are float32 numpy in the network frame (y-up world coordinates, metre
 input volume [crop_lo, crop_hi] (1.2 m for the paper's CPU configuration); latents are
 [B,128,6,6,6] and feature volumes [B,32,24,24,24], both [C, z, y, x].
 
-The model folder is what `tools/export/to_onnx.py` writes: `encoder`, `fusion`, `decoder` (latent ->
+The model folder is what `tools/export/to_onnx.py` writes: the encoder's PointNet split at its
+poolings (`encoder_block0..4`), `encoder` (feature grid -> latent), `fusion`, `decoder` (latent ->
 feature volume) and `decoder_mlp` (query point + sampled feature -> logit) graphs in fp32 and static
 INT8 (QDQ; the manifest's `graphs` maps each graph to its file per precision), and `manifest.json`
-with their sha256 and the configuration the nets assume. numba does the binning (point -> occupied
-(crop, cell)) and the decoder's trilinear feature sampling (align_corners, border, continuous index
-pn * 23), shared by `decode_grid` and `decode_points`; onnxruntime runs the nets.
+with their sha256 and the configuration the nets assume. numba does the encoder's binning, per-cell
+pooling and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping crops) and the
+decoder's trilinear feature sampling (align_corners, border, continuous index pn * 23), shared by
+`decode_grid` and `decode_points`; onnxruntime runs the nets.
 """
 
 from __future__ import annotations
@@ -22,9 +24,12 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from nbx_edge import cell_pooling as cp
+
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
-GRAPHS = ("encoder", "fusion", "decoder", "decoder_mlp")
+POINTNET_GRAPHS = ("encoder_block0", "encoder_block1", "encoder_block2", "encoder_block3", "encoder_block4")
+GRAPHS = POINTNET_GRAPHS + ("encoder", "fusion", "decoder", "decoder_mlp")
 PRECISIONS = ("int8", "fp32")
 _MLP_CHUNK = 4096        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident (2x)
 
@@ -79,50 +84,6 @@ def verify_files(model_dir: Path, manifest: dict, names) -> None:
         if actual != entry["sha256"]:
             raise ModelError(f"{path}: sha256 mismatch: manifest expects {entry['sha256']}, file has {actual} "
                              f"(file changed after export; re-export or restore it)")
-
-
-GRID = 24
-N_CELLS = GRID ** 3
-
-
-@njit(cache=True)
-def _compact_cells(key, n_crops):
-    """key [N] = crop * (24^3 + 1) + cell -> pool_index [N] (first-seen order), cell_count [U],
-    grid_gather [B * 24^3] (the occupied cell of each grid cell, U where empty; cell 24^3, the
-    reference's overflow cell, is pooled but feeds no grid cell)."""
-    stride = N_CELLS + 1
-    slot = np.full(n_crops * stride, -1, np.int64)
-    pool = np.empty(key.shape[0], np.int64)
-    first = np.empty(key.shape[0], np.int64)
-    u = 0
-    for i in range(key.shape[0]):
-        k = key[i]
-        if slot[k] < 0:
-            slot[k] = u
-            first[u] = k
-            u += 1
-        pool[i] = slot[k]
-    count = np.zeros((u, 1), np.float32)
-    for i in range(key.shape[0]):
-        count[pool[i], 0] += 1.0
-    gather = np.full(n_crops * N_CELLS, u, np.int64)
-    for c in range(u):
-        b = first[c] // stride
-        cell = first[c] - b * stride
-        if cell < N_CELLS:
-            gather[b * N_CELLS + cell] = c
-    return pool, count, gather
-
-
-def bin_cells(points: np.ndarray, crop_index: np.ndarray, crop_lo: np.ndarray, crop_hi: np.ndarray):
-    """Encoder binning: pn = (p - lo) / (hi - lo) (float32), cell = int(pn * 24) flattened
-    ix + 24 (iy + 24 iz) as the reference (no per-axis clamp, > 24^3 clamped to 24^3), then the
-    occupied (crop, cell) pairs. Returns (pool_index [N], cell_count [U,1], grid_gather [B*24^3])."""
-    lo = crop_lo[crop_index]
-    pn = (points - lo) / (crop_hi[crop_index] - lo)
-    x = (pn * np.float32(GRID)).astype(np.int64)
-    cells = np.minimum(x[:, 0] + GRID * (x[:, 1] + GRID * x[:, 2]), N_CELLS)
-    return _compact_cells(crop_index * (N_CELLS + 1) + cells, crop_lo.shape[0])
 
 
 @njit(cache=True)
@@ -265,9 +226,17 @@ class Nets:
 
     # ------------------------------------------------------------------ nets
 
-    def encode(self, points, crop_index, crop_lo, crop_hi) -> np.ndarray:
+    def encode(self, points, crop_index, crop_lo, crop_hi, share_cells: bool = True) -> np.ndarray:
         """points [N,3] world, crop_index [N] (0..B-1, the crop each point feeds), crop_lo/hi [B,3]
-        input-volume bounds -> latents [B,128,6,6,6]. Every point must lie in its crop (bounds inclusive)."""
+        input-volume bounds -> latents [B,128,6,6,6]. Every point must lie in its crop (bounds inclusive).
+        share_cells: run the PointNet once for the cells that overlapping crops share (same result;
+        False runs every (point, crop) pair, as the reference)."""
+        pts, ci, lo, hi = self._encoder_inputs(points, crop_index, crop_lo, crop_hi)
+        return self._s["encoder"].run(None, {"grid": self._feature_grid(pts, ci, lo, hi, share_cells)})[0]
+
+    @staticmethod
+    def _encoder_inputs(points, crop_index, crop_lo, crop_hi):
+        """Validated (points [N,3] f32, crop_index [N] i64, crop_lo, crop_hi [B,3] f32)."""
         lo = _f32("crop_lo", crop_lo, (3,))
         hi = _f32("crop_hi", crop_hi, (3,))
         if lo.shape != hi.shape or lo.shape[0] == 0:
@@ -286,9 +255,21 @@ class Nets:
             i = int(np.argmax(outside))
             raise ValueError(f"{int(outside.sum())} points lie outside their crop's input volume, e.g. point {i} "
                              f"{pts[i].tolist()} not in crop {ci[i]} [{lo[ci[i]].tolist()}, {hi[ci[i]].tolist()}]")
-        pool, count, gather = bin_cells(pts, ci, lo, hi)
-        return self._s["encoder"].run(None, {"points": pts, "pool_index": pool, "cell_count": count,
-                                             "grid_gather": gather})[0]
+        return pts, ci, lo, hi
+
+    def _feature_grid(self, pts, ci, lo, hi, share_cells: bool) -> np.ndarray:
+        plan = cp.pooling_plan(pts, ci, lo, hi, share=share_cells)
+        if plan.row_point.shape[0] == 0:
+            return np.zeros((lo.shape[0], self.feature_channels, self.grid, self.grid, self.grid), np.float32)
+        net = self._s[POINTNET_GRAPHS[0]].run(None, {"points": plan.points})[0]
+        for i, g in enumerate(POINTNET_GRAPHS[1:]):
+            net = self._s[g].run(None, {"x": cp.pool_concat(net, plan, first=i == 0)})[0]
+        return cp.mean_grid(net, plan)
+
+    def feature_grid(self, points, crop_index, crop_lo, crop_hi, share_cells: bool = True) -> np.ndarray:
+        """The encoder's scatter-mean PointNet features [B,32,24,24,24] ([C,z,y,x]) of encode()'s
+        inputs (the U-Net's input; the INT8 calibration feeds it)."""
+        return self._feature_grid(*self._encoder_inputs(points, crop_index, crop_lo, crop_hi), share_cells)
 
     def fuse(self, latent_mean) -> np.ndarray:
         """latent_mean [B,128,6,6,6] (latent_sum / count) -> fused latents [B,128,6,6,6]."""

@@ -2,13 +2,19 @@
 
 | file | inputs | outputs |
 | --- | --- | --- |
-| encoder.onnx | points [N,3] f32 world, pool_index [N] i64, cell_count [U,1] f32, grid_gather [B*24^3] i64 | latents [B,128,6,6,6] |
+| encoder_block0.onnx | points [P,3] f32 world | net [P,32] (fc_pos on the pos-enc, ResNet block 0) |
+| encoder_block{1..3}.onnx | x [R,64] = [net, max of net over the row's cell] | net [R,32] |
+| encoder_block4.onnx | x [R,64] | features [R,32] (block 4, fc_c) |
+| encoder.onnx | grid [B,32,24,24,24] (scatter-mean of the features, [C,z,y,x]) | latents [B,128,6,6,6] |
 | fusion.onnx | latent_mean [B,128,6,6,6] | latents [B,128,6,6,6] |
 | decoder.onnx | latents [B,128,6,6,6] | volume [B,32,24,24,24] ([C,z,y,x]) |
 | decoder_mlp.onnx | points [K,3] f32 world, features [K,32] (trilinear samples of the volume) | logits [K] |
 
-The encoder's inputs come from the runtime's numba binning (nbx_edge.nets.bin_cells), so the per-cell
-max pooling scatters into the U occupied cells only. Restructurings against the plain trace (same
+The encoder's PointNet is split at its per-cell poolings: the runtime (nbx_edge.cell_pooling) does
+the binning, the max pooling between the blocks and the scatter-mean into the grid with numba, on
+rows ordered by cell, sharing the cells that overlapping crops have in common (no scatter ops: ORT's
+ScatterND reductions race between intra-op threads, its ScatterElements is slow).
+Restructurings against the plain trace (same
 maths, checked against the golden vectors): the pos-enc is applied as sin/cos halves of fc_pos/fc_p
 (no 60-column concat), GroupNorm is two-pass with staged means (ORT's long float32 reductions are off
 by 1e-3), and each decoder stage's nearest-upsample + GN + conv runs as a sub-pixel conv at the low
@@ -24,6 +30,7 @@ import copy
 import torch
 from torch import nn
 
+from nbx_edge.nets import POINTNET_GRAPHS
 from tools.export import nets_torch as nt
 
 
@@ -82,28 +89,41 @@ def _exportable(module: nn.Module) -> nn.Module:
     return module
 
 
-class EncoderGraph(nn.Module):
-    """Inputs from the runtime's binning (nbx_edge.nets.bin_cells): points [N,3], pool_index [N] (the
-    point's occupied (crop, cell), 0..U-1), cell_count [U,1] float32, grid_gather [B*24^3] (occupied
-    cell feeding each grid cell, U for empty cells)."""
+class PointNetInGraph(nn.Module):
+    """points [P,3] world -> net [P,32]: block 0 on fc_pos of the pos-enc (no pooling yet)."""
 
     def __init__(self, encoder: nt.Encoder):
         super().__init__()
-        self.enc = _exportable(encoder)
+        self.enc = encoder
 
-    def forward(self, points, pool_index, cell_count, grid_gather):
-        e = self.enc
-        n_cells = cell_count.shape[0]
-        net = e.blocks[0](pe_linear(e.fc_pos, points))
-        idx = pool_index[:, None].expand(-1, nt.HIDDEN)
-        for block in e.blocks[1:]:
-            pooled = torch.full((n_cells, nt.HIDDEN), float("-inf")).scatter_reduce(0, idx, net, reduce="amax")
-            net = block(torch.cat([net, pooled[pool_index]], dim=1))
-        feat = e.fc_c(net)
-        mean = torch.zeros(n_cells, nt.C_DIM).scatter_add(0, idx, feat) / cell_count
-        grid = torch.cat([mean, torch.zeros(1, nt.C_DIM)], dim=0)[grid_gather]
-        grid = grid.reshape(-1, nt.GRID, nt.GRID, nt.GRID, nt.C_DIM).permute(0, 4, 1, 2, 3)
-        return e.unet3d(grid)
+    def forward(self, points):
+        return self.enc.blocks[0](pe_linear(self.enc.fc_pos, points))
+
+
+class PointNetBlockGraph(nn.Module):
+    """x [R,64] = [net, its cell's max of net] -> ResNet block `index` [R,32]; the last block also
+    applies fc_c (-> point features [R,32])."""
+
+    def __init__(self, encoder: nt.Encoder, index: int):
+        super().__init__()
+        self.block = encoder.blocks[index]
+        self.fc_c = encoder.fc_c if index == len(encoder.blocks) - 1 else None
+
+    def forward(self, x):
+        net = self.block(x)
+        return net if self.fc_c is None else self.fc_c(net)
+
+
+class EncoderGridGraph(nn.Module):
+    """Scatter-mean feature grids [B,32,24,24,24] ([C,z,y,x]) -> latents [B,128,6,6,6] (U-Net
+    encoder path)."""
+
+    def __init__(self, encoder: nt.Encoder):
+        super().__init__()
+        self.unet3d = _exportable(encoder.unet3d)
+
+    def forward(self, grid):
+        return self.unet3d(grid)
 
 
 class SubPixelUpConv(nn.Module):
@@ -185,23 +205,22 @@ class DecoderMLPGraph(nn.Module):
         return d.fc_out(torch.relu(net)).squeeze(-1)
 
 
-GRAPHS = ("encoder", "fusion", "decoder", "decoder_mlp")
-
-
 def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet):
     """name -> (module, example inputs, input names, output names, dynamic axes)."""
     g = torch.Generator().manual_seed(0)
-    n, u, b, k = 64, 40, 2, 100
-    pool = torch.cat([torch.arange(u), torch.randint(0, u, (n - u,), generator=g)])
-    gather = torch.full((b * nt.N_CELLS,), u, dtype=torch.long)
-    gather[torch.randperm(b * nt.N_CELLS, generator=g)[:u]] = torch.arange(u)
+    n, b, k = 64, 2, 100
     lat = torch.randn(b, *nt.LATENT_SHAPE, generator=g)
+    assert len(POINTNET_GRAPHS) == nt.N_BLOCKS
+    specs = {POINTNET_GRAPHS[0]: (PointNetInGraph(encoder), (torch.rand(n, 3, generator=g),), ["points"], ["net"],
+                                  {"points": {0: "n"}, "net": {0: "n"}})}
+    for i, name in enumerate(POINTNET_GRAPHS[1:], start=1):
+        out = "features" if name == POINTNET_GRAPHS[-1] else "net"
+        specs[name] = (PointNetBlockGraph(encoder, i), (torch.randn(n, 2 * nt.HIDDEN, generator=g),), ["x"], [out],
+                       {"x": {0: "r"}, out: {0: "r"}})
     return {
-        "encoder": (EncoderGraph(encoder),
-                    (torch.rand(n, 3, generator=g), pool, torch.bincount(pool, minlength=u).float()[:, None], gather),
-                    ["points", "pool_index", "cell_count", "grid_gather"], ["latents"],
-                    {"points": {0: "n"}, "pool_index": {0: "n"}, "cell_count": {0: "u"}, "grid_gather": {0: "g"},
-                     "latents": {0: "b"}}),
+        **specs,
+        "encoder": (EncoderGridGraph(encoder), (torch.randn(b, nt.C_DIM, nt.GRID, nt.GRID, nt.GRID, generator=g),),
+                    ["grid"], ["latents"], {"grid": {0: "b"}, "latents": {0: "b"}}),
         "fusion": (fusion, (lat,), ["latent_mean"], ["latents"], {"latent_mean": {0: "b"}, "latents": {0: "b"}}),
         "decoder": (DecoderVolumeGraph(decoder), (lat,), ["latents"], ["volume"],
                     {"latents": {0: "b"}, "volume": {0: "b"}}),

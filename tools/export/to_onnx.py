@@ -33,7 +33,8 @@ CONFIG = {"voxel_size_m": 1.0, "input_size_m": 1.2, "grid": 24, "latent_shape": 
 # Quantized op types per graph: the convolutions (the cost). The PointNet and the decoder MLP stay fp32:
 # their 32-wide layers gained nothing measurable from INT8 here (QDQ overhead ~ the GEMM saving) and
 # lost accuracy.
-QUANT_OPS = {"encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv"], "decoder_mlp": []}
+QUANT_OPS = {**{g: [] for g in rt.POINTNET_GRAPHS},
+             "encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv"], "decoder_mlp": []}
 CALIB_PERCENTILE = 99.999
 
 
@@ -55,51 +56,11 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
             torch.onnx.export(module.eval(), args, str(path), input_names=inputs, output_names=outputs,
                               dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
         model = onnx.load(str(path))
-        del model.graph.value_info[:]      # the tracer's intermediate shapes are partly wrong (scatter targets)
-        _unwrap_scatters(model.graph)
+        del model.graph.value_info[:]      # drop the tracer's intermediate shapes (ORT infers its own)
         if name == "decoder":
             assert subpixel_pads(model.graph) == 16, "expected 2 x 8 sub-pixel convs in the decoder"
         onnx.checker.check_model(model)
         onnx.save(model, str(path))
-
-
-def _unwrap_scatters(graph) -> None:
-    """Drop the Ifs the tracer wraps around each `ScatterElements` (an empty-index guard whose else
-    branch copies data, indices and updates through Identity nodes on every call).
-
-    ScatterElements stays: ORT's ScatterND with a reduction is ~7x faster but races between
-    intra-op threads on duplicate indices (wrong per-cell maxima at 2 threads; see
-    tests/test_nets_golden.py::test_batched_frame_encode_is_deterministic)."""
-    nodes = list(graph.node)
-    producer = {o: n for n in nodes for o in n.output}
-
-    def refs(n):
-        out = set(n.input)
-        for a in n.attribute:
-            if a.type == a.GRAPH:
-                for m in a.g.node:
-                    out |= refs(m)
-        return out
-
-    drop = set()
-    for n in nodes:
-        wrap = producer.get(n.input[0]) if n.op_type == "ScatterElements" else None
-        if wrap is None or wrap.op_type != "If":
-            continue
-        else_g = next(a.g for a in wrap.attribute if a.name == "else_branch")
-        unwrap = next(m for m in nodes if m.op_type == "If" and n.output[0] in refs(m) and m is not wrap)
-        n.input[:] = [m.input[0] for m in else_g.node]
-        n.output[0] = unwrap.output[0]
-        drop |= {id(wrap), id(unwrap)}
-    kept = [n for n in nodes if id(n) not in drop]
-    needed = {o.name for o in graph.output}                  # dead-code elimination, back to front
-    live = []
-    for n in reversed(kept):
-        if any(o in needed for o in n.output):
-            live.append(n)
-            needed |= refs(n)
-    del graph.node[:]
-    graph.node.extend(reversed(live))
 
 
 def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> dict:
@@ -157,8 +118,8 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int 
             m = fc.crop_index == b
             pts, ci = fc.points[m], np.zeros(int(m.sum()), np.int64)
             lo, hi = fc.crop_lo[b:b + 1], fc.crop_hi[b:b + 1]
-            pool, count, gather = rt.bin_cells(pts, ci, lo, hi)
-            feeds["encoder"].append({"points": pts, "pool_index": pool, "cell_count": count, "grid_gather": gather})
+            grid = nets.feature_grid(pts, ci, lo, hi)
+            feeds["encoder"].append({"grid": grid})
             lat = nets.encode(pts, ci, lo, hi)
             feeds["fusion"].append({"latent_mean": lat})
             fused = nets.fuse(lat)
