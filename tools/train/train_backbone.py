@@ -102,7 +102,11 @@ def validate(model: Backbone, valset: CropSet, rt: common.Runtime, thresholds: l
     return out
 
 
-def _lr_at(step: int, lr: float, warmup: int) -> float:
+def _lr_at(step: int, lr: float, warmup: int, milestones=()) -> float:
+    """Linear warm-up to `lr`, then the lr of the last milestone [step, lr] reached (step-wise decay)."""
+    for at, value in sorted((int(a), float(v)) for a, v in milestones):
+        if step >= at:
+            lr = value
     return lr * min(1.0, (step + 1) / max(1, warmup))
 
 
@@ -197,7 +201,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
             break
         step = state["step"]
         for g in optimizer.param_groups:
-            g["lr"] = _lr_at(step, float(tc["lr"]), int(tc.get("warmup_steps", 0)))
+            g["lr"] = _lr_at(step, float(tc["lr"]), int(tc.get("warmup_steps", 0)), tc.get("lr_milestones") or ())
         ids = rng.integers(0, len(trainset), size=bs)
         batch = trainset.batch(ids, rng, rt.device)
         t0 = time.perf_counter()

@@ -51,6 +51,7 @@ train:
   batch_size: 8
   lr: 5.0e-4
   warmup_steps: 100
+  lr_milestones: [[2100, 1.5e-4]]   # [global step, lr]: step-wise decay (IoU flat at 5e-4 from step 800 to 2000)
   grad_clip: 1.0
   max_steps: null
   log_every: 10
