@@ -168,3 +168,31 @@ def test_cli_help():
     r = subprocess.run([sys.executable, "tools/export/to_onnx.py", "--help"], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0 and "--backbone" in r.stdout and "--calib" in r.stdout
+
+
+def test_pool_before_dequantize_keeps_values(random_models_dir):
+    """Q -> DQ -> Relu -> MaxPool == Q -> MaxPool -> DQ -> Relu, and the exported INT8 encoder pools uint8."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from tools.export.to_onnx import pool_before_dequantize
+
+    inits = [numpy_helper.from_array(np.float32(0.05), "s"), numpy_helper.from_array(np.uint8(100), "zp")]
+    nodes = [helper.make_node("QuantizeLinear", ["x", "s", "zp"], ["q"]),
+             helper.make_node("DequantizeLinear", ["q", "s", "zp"], ["d"]),
+             helper.make_node("Relu", ["d"], ["r"]),
+             helper.make_node("MaxPool", ["r"], ["y"], kernel_shape=[2, 2, 2], strides=[2, 2, 2])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 4, 4, 4])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3, 2, 2, 2])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    x = np.random.default_rng(0).normal(0, 3, (1, 3, 4, 4, 4)).astype(np.float32)
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    before = run(model)
+    assert pool_before_dequantize(model.graph) == 1
+    onnx.checker.check_model(model)
+    assert [n.op_type for n in model.graph.node] == ["QuantizeLinear", "MaxPool", "DequantizeLinear", "Relu"]
+    np.testing.assert_array_equal(run(model), before)
+    enc = onnx.load(str(random_models_dir / "encoder.int8.onnx")).graph
+    producer = {o: n.op_type for n in enc.node for o in n.output}
+    assert [producer[n.input[0]] for n in enc.node if n.op_type == "MaxPool"] == ["QuantizeLinear"] * 2

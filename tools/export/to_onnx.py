@@ -63,6 +63,40 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
         onnx.save(model, str(path))
 
 
+def pool_before_dequantize(graph) -> int:
+    """Q -> DQ -> Relu -> MaxPool becomes Q -> MaxPool (uint8) -> DQ -> Relu: DQ and ReLU are
+    non-decreasing, so they commute with the max, the values are the same, and ORT pools the uint8
+    tensor (NHWC) and dequantizes 1/8 of it. Returns how many were moved.
+    (Folding the ReLU into the conv's output quantization as well was tried: without the ReLU
+    the dequantized conv output feeds the GroupNorm's nodes directly and ORT gives each consumer its
+    own DequantizeLinear, slower overall.)"""
+    nodes = list(graph.node)
+    producer = {o: n for n in nodes for o in n.output}
+    consumers = {}
+    for n in nodes:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    moved = 0
+    for mp in [n for n in nodes if n.op_type == "MaxPool"]:
+        relu = producer.get(mp.input[0])
+        dq = producer.get(relu.input[0]) if relu is not None and relu.op_type == "Relu" else None
+        if dq is None or dq.op_type != "DequantizeLinear" or len(mp.output) != 1 \
+                or len(consumers[dq.output[0]]) != 1 or len(consumers[relu.output[0]]) != 1:
+            continue
+        out = mp.output[0]
+        mp.input[0] = dq.input[0]
+        mp.output[0] = out + "_quantized"
+        dq.input[0] = mp.output[0]
+        relu.output[0] = out
+        for n in (dq, relu):                      # keep the node list topologically sorted
+            graph.node.remove(n)
+        at = list(graph.node).index(mp) + 1
+        graph.node.insert(at, relu)
+        graph.node.insert(at, dq)
+        moved += 1
+    return moved
+
+
 def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> dict:
     files = {}
     for p in precisions:
@@ -144,10 +178,11 @@ def _quiet_root_logger():
 
 
 def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
+    import onnx
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-    ort.set_default_logger_severity(3)     # calibration sessions warn about the tracer's scatter shapes
+    ort.set_default_logger_severity(3)     # quiet the calibration sessions' warnings
     for g in (g for g in rt.GRAPHS if QUANT_OPS[g]):
         with tempfile.TemporaryDirectory() as tmp, _quiet_root_logger():
             quantize_static(str(out_dir / f"{g}.onnx"), str(out_dir / f"{g}.int8.onnx"),
@@ -157,6 +192,10 @@ def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
                             calibrate_method=CalibrationMethod.Percentile,
                             extra_options={"WeightSymmetric": True, "CalibPercentile": CALIB_PERCENTILE,
                                            "CalibTempDir": tmp})
+        model = onnx.load(str(out_dir / f"{g}.int8.onnx"))
+        if pool_before_dequantize(model.graph):
+            onnx.checker.check_model(model)
+            onnx.save(model, str(out_dir / f"{g}.int8.onnx"))
 
 
 def int8_agreement(fp32: rt.Nets, int8: rt.Nets, frames, tau_occ: float) -> dict:
@@ -242,7 +281,9 @@ def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, 
     q8 = rt.Nets.load(out_dir, "int8", threads=threads)
     extra["int8"] = {"quantization": {"format": "QDQ", "activations": "uint8 asymmetric", "weights":
                                       "int8 symmetric per channel", "ops": QUANT_OPS,
-                                      "calibration": f"Percentile {CALIB_PERCENTILE}, one crop per batch"},
+                                      "calibration": f"Percentile {CALIB_PERCENTILE}, one crop per batch",
+                                      "rewrites": "MaxPool on the uint8 tensor before DequantizeLinear + Relu "
+                                                  "(pool_before_dequantize: same values)"},
                      "calibration": {"source": desc, "n_frames": len(cal), "n_crops": sum(len(f.crop_lo) for f in cal)},
                      "agreement": int8_agreement(fp32, q8, held_out, tau_occ)}
     return _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
