@@ -201,8 +201,10 @@ class Nets:
         manifest = read_manifest(model_dir)
         files = manifest["graphs"].get(precision)
         if not isinstance(files, dict) or not all(g in files for g in GRAPHS):
-            raise ModelError(f"{model_dir / MANIFEST_NAME}: no complete {precision!r} graph set {GRAPHS} "
-                             f"(precisions listed: {sorted(manifest['graphs'])})")
+            missing = [g for g in GRAPHS if not isinstance(files, dict) or g not in files]
+            raise ModelError(f"{model_dir / MANIFEST_NAME}: no complete {precision!r} graph set {GRAPHS}: missing "
+                             f"{missing} (precisions listed: {sorted(manifest['graphs'])}; a folder exported before "
+                             f"this runtime's graph set: re-export it with tools/export/to_onnx.py)")
         if verify:
             verify_files(model_dir, manifest, [files[g] for g in GRAPHS])
         so = ort.SessionOptions()

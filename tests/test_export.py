@@ -196,3 +196,16 @@ def test_pool_before_dequantize_keeps_values(random_models_dir):
     enc = onnx.load(str(random_models_dir / "encoder.int8.onnx")).graph
     producer = {o: n.op_type for n in enc.node for o in n.output}
     assert [producer[n.input[0]] for n in enc.node if n.op_type == "MaxPool"] == ["QuantizeLinear"] * 2
+
+
+def test_incomplete_graph_set_is_refused_by_name(random_models_dir, tmp_path):
+    """A folder exported before the PointNet split (no encoder_block graphs) fails with the missing names."""
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    m = json.loads((d / "manifest.json").read_text())
+    for p in m["graphs"]:
+        del m["graphs"][p]["encoder_block2"]
+    (d / "manifest.json").write_text(json.dumps(m))
+    for p in ("int8", "fp32"):
+        with pytest.raises(rt.ModelError, match=r"missing \['encoder_block2'\].*re-export"):
+            rt.Nets.load(d, p)
