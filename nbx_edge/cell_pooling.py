@@ -109,8 +109,11 @@ def _plan(key, uid, n_crops, n_unique, share):
     for i in range(n):
         members[fill[slot[i]]] = uid[i]
         fill[slot[i]] += 1
-    for s in range(u):                                 # each slot's points in uid order (insertion sort)
-        for a in range(start[s] + 1, start[s + 1]):
+    for s in range(u):                                 # each slot's points in uid order
+        if start[s + 1] - start[s] > 32:
+            members[start[s]:start[s + 1]] = np.sort(members[start[s]:start[s + 1]])
+            continue
+        for a in range(start[s] + 1, start[s + 1]):     # insertion sort: a few points per cell
             v = members[a]
             b = a - 1
             while b >= start[s] and members[b] > v:

@@ -46,8 +46,8 @@ def _check_plan(points, crop_index, crop_lo, crop_hi):
 
 def _boundary_frame():
     """Two overlapping crops 1 m apart (x) and a third above, points on 5 cm cell faces, on the crops'
-    faces (pn == 0 and pn == 1: x wraps into the next row, z == hi is the overflow cell), plus
-    random points; every point is fed to every crop that contains it."""
+    faces (pn == 0 and pn == 1: x wraps into the next row, z == hi is the overflow cell), random
+    points and one cell of 80 points; every point is fed to every crop that contains it."""
     rng = np.random.default_rng(3)
     lo = np.float32([[-0.1, -0.1, -0.1], [0.9, -0.1, -0.1], [-0.1, 0.9, -0.1]])
     hi = lo + np.float32(1.2)
@@ -56,7 +56,8 @@ def _boundary_frame():
     face[:100, 0] = np.float32(1.1)          # crop 0's upper x face (pn_x == 1 there) = inside crop 1
     face[100:150, 2] = np.float32(1.1)       # upper z face: cell > 24^3 -> overflow cell
     face[150:200, 0] = np.float32(0.9)       # crop 1's lower x face
-    pts = np.concatenate([face, rng.uniform(-0.1, 2.1, (1500, 3)).astype(np.float32),
+    dense = (np.float32([1.0, 0.5, 0.5]) + rng.uniform(0.001, 0.049, (80, 3))).astype(np.float32)  # one cell, 2 crops
+    pts = np.concatenate([face, rng.uniform(-0.1, 2.1, (1500, 3)).astype(np.float32), dense,
                           face[:40]])        # exact duplicates
     inside = (pts[:, None, :] >= lo[None]) & (pts[:, None, :] <= hi[None])
     pi, ci = np.nonzero(inside.all(-1))
