@@ -6,12 +6,18 @@ input volume [crop_lo, crop_hi] (1.2 m for the paper's CPU configuration); laten
 
 The model folder is what `tools/export/to_onnx.py` writes: the encoder's PointNet split at its
 poolings (`encoder_block0..4`), `encoder` (feature grid -> latent), `fusion`, `decoder` (latent ->
-feature volume) and `decoder_mlp` (query point + sampled feature -> logit) graphs in fp32 and static
-INT8 (QDQ; the manifest's `graphs` maps each graph to its file per precision), and `manifest.json`
-with their sha256 and the configuration the nets assume. numba does the encoder's binning, per-cell
-pooling and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping crops) and the
-decoder's trilinear feature sampling (align_corners, border, continuous index pn * 23), shared by
-`decode_grid` and `decode_points`; onnxruntime runs the nets.
+feature volume), `decoder_pos` (query coordinates -> the decoder's first-layer position term, one
+[32] vector per axis) and `decoder_mlp` (position term + sampled feature -> logit) graphs in fp32
+and static INT8 (QDQ; the manifest's `graphs` maps each graph to its file per precision), and
+`manifest.json` with their sha256 and the configuration the nets assume. numba does the encoder's
+binning, per-cell pooling and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping
+crops) and the decoder's trilinear feature sampling (align_corners, border, continuous index
+pn * 23), shared by `decode_grid` and `decode_points`; onnxruntime runs the nets.
+
+The position term is separable: the positional encoding is per axis and fc_p is linear, so
+fc_p(PE(p)) - bias = T_x(p_x) + T_y(p_y) + T_z(p_z). `decode_points` evaluates the three terms per
+point; `decode_grid` evaluates them on the n values of each axis only and sums them by broadcasting
+(the same float additions, so both paths give identical logits at the same points).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +36,9 @@ from nbx_edge import cell_pooling as cp
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 POINTNET_GRAPHS = ("encoder_block0", "encoder_block1", "encoder_block2", "encoder_block3", "encoder_block4")
-GRAPHS = POINTNET_GRAPHS + ("encoder", "fusion", "decoder", "decoder_mlp")
+GRAPHS = POINTNET_GRAPHS + ("encoder", "fusion", "decoder", "decoder_pos", "decoder_mlp")
 PRECISIONS = ("int8", "fp32")
-_MLP_CHUNK = 4096        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident (2x)
+_MLP_CHUNK = 2048        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident
 
 
 class ModelError(RuntimeError):
@@ -135,14 +142,23 @@ def sample_volume(volume: np.ndarray, pn: np.ndarray) -> np.ndarray:
     return _trilinear(volume_cl, np.ascontiguousarray(pn, dtype=np.float32), out)
 
 
-def grid_queries(query_lo: np.ndarray, size: float = 1.0, n: int = 25) -> np.ndarray:
-    """[B,3] lower corners -> [B,n,n,n,3] query points query_lo + k * t, t = ((lo + size) - lo) / n in
-    float32 (as the reference), indexed [kx, ky, kz]."""
+def grid_axes(query_lo: np.ndarray, size: float = 1.0, n: int = 25) -> np.ndarray:
+    """[B,3] lower corners -> [B,n,3] coordinates query_lo + k * t of each axis, t = ((lo + size) - lo) / n
+    in float32 (as the reference)."""
     lo = np.asarray(query_lo, np.float32)
     t = ((lo + np.float32(size)) - lo) / np.float32(n)
     k = np.arange(n, dtype=np.float32)
-    axes = lo[:, None, :] + k[None, :, None] * t[:, None, :]         # [B,n,3]
-    q = np.empty((lo.shape[0], n, n, n, 3), np.float32)
+    return lo[:, None, :] + k[None, :, None] * t[:, None, :]
+
+
+def grid_queries(query_lo: np.ndarray, size: float = 1.0, n: int = 25) -> np.ndarray:
+    """[B,3] lower corners -> [B,n,n,n,3] query points (`grid_axes` combined), indexed [kx, ky, kz]."""
+    return _grid_points(grid_axes(query_lo, size, n))
+
+
+def _grid_points(axes: np.ndarray) -> np.ndarray:
+    n = axes.shape[1]
+    q = np.empty((axes.shape[0], n, n, n, 3), np.float32)
     q[..., 0] = axes[:, :, None, None, 0]
     q[..., 1] = axes[:, None, :, None, 1]
     q[..., 2] = axes[:, None, None, :, 2]
@@ -165,8 +181,12 @@ def _f32(name: str, a, shape_tail: tuple, ndim: int | None = None) -> np.ndarray
 class Nets:
     """Encoder, fusion and decoder sessions of one model folder, created once and warmed up."""
 
-    def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str):
+    def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str, mlp_sessions=()):
         self._s = sessions
+        # decoder_mlp as several 1-thread sessions, one per worker over interleaved chunks: its small
+        # GEMMs scale better across cores that way than with intra-op threads (sync per node)
+        self._mlp_s = list(mlp_sessions) or [sessions["decoder_mlp"]]
+        self._pool = ThreadPoolExecutor(len(self._mlp_s), thread_name_prefix="nbx-mlp") if len(self._mlp_s) > 1 else None
         self.manifest = manifest
         self.model_dir = Path(model_dir)
         self.precision = precision
@@ -214,8 +234,12 @@ class Nets:
         so.log_severity_level = 3
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         sessions = {g: ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
-                    for g in GRAPHS}
-        nets = cls(sessions, manifest, model_dir, precision)
+                    for g in GRAPHS if g != "decoder_mlp"}
+        so.intra_op_num_threads = 1
+        mlp = [ort.InferenceSession(str(model_dir / files["decoder_mlp"]), so, providers=["CPUExecutionProvider"])
+               for _ in range(int(threads))]
+        sessions["decoder_mlp"] = mlp[0]
+        nets = cls(sessions, manifest, model_dir, precision, mlp)
         nets._warm_up()
         return nets
 
@@ -225,6 +249,9 @@ class Nets:
         pts = np.full((16, 3), self.input_size_m / 2, np.float32)
         lat = self.encode(pts, np.arange(16) % 2, lo, hi)
         self.decode_grid(self.fuse(lat), lo, hi, lo + 0.1, n=4)
+        zeros = np.zeros((8, self.feature_channels), np.float32)
+        for session in self._mlp_s[1:]:
+            session.run(None, {"position": zeros, "features": zeros})
 
     # ------------------------------------------------------------------ nets
 
@@ -279,18 +306,45 @@ class Nets:
         return self._s["fusion"].run(None, {"latent_mean": z})[0]
 
     def feature_volume(self, latents) -> np.ndarray:
-        """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24]."""
+        """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24] (a view of the graph's
+        channel-last [B,24,24,24,32], which is what sample_volume reads)."""
         z = _f32("latents", latents, self.latent_shape, 5)
-        return self._s["decoder"].run(None, {"latents": z})[0]
+        return self._s["decoder"].run(None, {"latents": z})[0].transpose(0, 4, 1, 2, 3)
 
-    def _mlp(self, points: np.ndarray, features: np.ndarray) -> np.ndarray:
-        out = np.empty(points.shape[0], np.float32)
-        for s in range(0, points.shape[0], _MLP_CHUNK):
-            e = min(s + _MLP_CHUNK, points.shape[0])
-            out[s:e] = self._s["decoder_mlp"].run(None, {"points": points[s:e], "features": features[s:e]})[0]
+    def _axis_terms(self, coords: np.ndarray) -> np.ndarray:
+        """coords [K,3] world -> [K,3,32] first-layer position terms T_a(coords[:, a]) per axis a."""
+        return self._s["decoder_pos"].run(None, {"points": coords})[0]
+
+    def position_terms(self, points: np.ndarray) -> np.ndarray:
+        """[K,3] world query points -> [K,32] first-layer position terms (fc_p(PE(p)) without its bias)."""
+        t = self._axis_terms(points)
+        return (t[:, 0] + t[:, 1]) + t[:, 2]
+
+    def grid_position_terms(self, axes: np.ndarray) -> np.ndarray:
+        """[B,n,3] axis coordinates (`grid_axes`) -> [B,n,n,n,32] position terms of the grid ([kx,ky,kz]),
+        from 3 n axis terms instead of n^3 points (the same additions as `position_terms`)."""
+        b, n = axes.shape[:2]
+        t = self._axis_terms(np.ascontiguousarray(axes.reshape(b * n, 3))).reshape(b, n, 3, -1)
+        return (t[:, :, None, None, 0] + t[:, None, :, None, 1]) + t[:, None, None, :, 2]
+
+    def _mlp(self, pos: np.ndarray, features: np.ndarray) -> np.ndarray:
+        out = np.empty(pos.shape[0], np.float32)
+        chunks = [(s, min(s + _MLP_CHUNK, pos.shape[0])) for s in range(0, pos.shape[0], _MLP_CHUNK)]
+
+        def work(i):
+            session = self._mlp_s[i]
+            for s, e in chunks[i::len(self._mlp_s)]:
+                out[s:e] = session.run(None, {"position": pos[s:e], "features": features[s:e]})[0]
+
+        if self._pool is None or len(chunks) == 1:
+            for s, e in chunks:
+                out[s:e] = self._mlp_s[0].run(None, {"position": pos[s:e], "features": features[s:e]})[0]
+        else:
+            for f in [self._pool.submit(work, i) for i in range(len(self._mlp_s))]:
+                f.result()
         return out
 
-    def _decode(self, latents, crop_lo, crop_hi, queries: np.ndarray) -> np.ndarray:
+    def _decode(self, latents, crop_lo, crop_hi, queries: np.ndarray, pos: np.ndarray) -> np.ndarray:
         lo = _f32("crop_lo", crop_lo, (3,))
         hi = _f32("crop_hi", crop_hi, (3,))
         b, m = queries.shape[:2]
@@ -300,18 +354,19 @@ class Nets:
         volume = self.feature_volume(latents)
         pn = (queries - lo[:, None, :]) / (hi - lo)[:, None, :]
         feat = sample_volume(volume, pn)
-        return self._mlp(queries.reshape(-1, 3), feat.reshape(b * m, -1)).reshape(b, m)
+        return self._mlp(pos.reshape(b * m, -1), feat.reshape(b * m, -1)).reshape(b, m)
 
     def decode_points(self, latents, crop_lo, crop_hi, queries) -> np.ndarray:
         """Occupancy logits [B,M] at world query points [B,M,3] of each crop (outside the input volume
         the features are clamped to its border, as in the reference)."""
         q = _f32("queries", queries, (3,), 3)
-        return self._decode(latents, crop_lo, crop_hi, q)
+        return self._decode(latents, crop_lo, crop_hi, q, self.position_terms(q.reshape(-1, 3)))
 
     def decode_grid(self, latents, crop_lo, crop_hi, query_lo, size: float = 1.0, n: int = 25) -> np.ndarray:
         """Logits [B,n,n,n] ([kx,ky,kz]) on the grid query_lo + k * size / n, k = 0..n-1 per axis."""
         qlo = _f32("query_lo", query_lo, (3,))
         if n < 1 or not size > 0:
             raise ValueError(f"need n >= 1 and size > 0, got n={n}, size={size}")
-        q = grid_queries(qlo, size, n).reshape(qlo.shape[0], n ** 3, 3)
-        return self._decode(latents, crop_lo, crop_hi, q).reshape(qlo.shape[0], n, n, n)
+        axes = grid_axes(qlo, size, n)
+        q = _grid_points(axes).reshape(qlo.shape[0], n ** 3, 3)
+        return self._decode(latents, crop_lo, crop_hi, q, self.grid_position_terms(axes)).reshape(qlo.shape[0], n, n, n)

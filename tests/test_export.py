@@ -209,3 +209,79 @@ def test_incomplete_graph_set_is_refused_by_name(random_models_dir, tmp_path):
     for p in ("int8", "fp32"):
         with pytest.raises(rt.ModelError, match=r"missing \['encoder_block2'\].*re-export"):
             rt.Nets.load(d, p)
+
+
+def test_grid_and_point_paths_agree_on_bundled_models(frame):
+    """decode_grid (position terms from the 3 n axis values) == decode_points (per point) on the trained
+    models, both precisions: the same additions, so the same logits bit for bit."""
+    for precision in ("int8", "fp32"):
+        nets = rt.Nets.load(precision=precision)
+        lat = nets.fuse(nets.encode(frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi))
+        grid = nets.decode_grid(lat, frame.crop_lo, frame.crop_hi, frame.voxel_lo, size=1.0, n=25)
+        q = rt.grid_queries(frame.voxel_lo, 1.0, 25)
+        np.testing.assert_array_equal(grid.reshape(len(q), -1),
+                                      nets.decode_points(lat, frame.crop_lo, frame.crop_hi, q.reshape(len(q), -1, 3)))
+
+
+def test_position_terms_match_torch_fc_p(fp32):
+    """decoder_pos + the bias folded into fc_c[0]: position_terms(p) + fc_p.bias == fc_p(PE(p))."""
+    (_, decoder), g = nt.random_backbone(0), torch.Generator().manual_seed(5)
+    p = torch.rand(300, 3, generator=g) * 6 - 3
+    with torch.no_grad():
+        ref = decoder.fc_p(nt.positional_encoding(p)).numpy()
+    got = fp32.position_terms(p.numpy()) + decoder.fc_p.bias.detach().numpy()
+    assert np.abs(got - ref).max() <= 2e-5
+
+
+def test_cheap_group_norms_match_torch():
+    """The GroupNorm forms of the graphs that get INT8-quantized, and the channel-last sub-pixel decoder
+    volume (both norm forms), against torch."""
+    from tools.export.onnx_graphs import ChannelLastGroupNorm, DecoderVolumeGraph, FastGroupNorm, TwoPassGroupNorm
+
+    g = torch.Generator().manual_seed(1)
+    gn = torch.nn.GroupNorm(8, 32)
+    with torch.no_grad():
+        gn.weight.copy_(torch.randn(32, generator=g))
+        gn.bias.copy_(torch.randn(32, generator=g))
+        x = torch.relu(torch.randn(2, 32, 12, 12, 12, generator=g)) + 3.0      # mean >> std: one-pass variance
+        ref = gn(x)
+        assert (TwoPassGroupNorm(gn)(x) - ref).abs().max() <= 1e-5
+        assert (FastGroupNorm(gn)(x) - ref).abs().max() <= 1e-4
+        for exact in (True, False):
+            y = ChannelLastGroupNorm(gn, exact)(x.permute(0, 2, 3, 4, 1)).permute(0, 4, 1, 2, 3)
+            assert (y - ref).abs().max() <= (1e-5 if exact else 1e-4)
+        _, decoder = nt.random_backbone(0)
+        lat = torch.relu(torch.randn(2, 128, 6, 6, 6, generator=g))
+        vol = decoder.feature_volume(lat)
+        for exact in (True, False):
+            got = DecoderVolumeGraph(decoder, exact)(lat).permute(0, 4, 1, 2, 3)
+            assert (got - vol).abs().max() <= 1e-4 * vol.abs().max()
+
+
+def test_int8_decoder_interleaves_uint8(random_models_dir):
+    """The sub-pixel interleave of the INT8 decoder moves uint8 (its DequantizeLinear moved below it) and
+    each up-stage's 3 border Slices are one Slice."""
+    import onnx
+
+    m = onnx.load(str(random_models_dir / "decoder.int8.onnx"))
+    producer = {o: n for n in m.graph.node for o in n.output}
+    interleaves = [n for n in m.graph.node if n.op_type == "Transpose"
+                   and len(next(a for a in n.attribute if a.name == "perm").ints) == 8]
+    assert len(interleaves) == 2
+    for n in interleaves:
+        src = producer[n.input[0]]
+        while src.op_type in ("Reshape", "Transpose", "Slice"):
+            src = producer[src.input[0]]
+        assert src.op_type == "QuantizeLinear", src.op_type
+    assert sum(n.op_type == "Slice" for n in m.graph.node) == 2
+
+
+def test_folder_without_decoder_pos_is_refused(random_models_dir, tmp_path):
+    """A folder exported before the separable position term (NCDHW decoder volume, points-input MLP)."""
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    m = json.loads((d / "manifest.json").read_text())
+    del m["graphs"]["fp32"]["decoder_pos"]
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(rt.ModelError, match=r"missing \['decoder_pos'\].*re-export"):
+        rt.Nets.load(d, "fp32")

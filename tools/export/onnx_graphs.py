@@ -7,8 +7,9 @@
 | encoder_block4.onnx | x [R,64] | features [R,32] (block 4, fc_c) |
 | encoder.onnx | grid [B,32,24,24,24] (scatter-mean of the features, [C,z,y,x]) | latents [B,128,6,6,6] |
 | fusion.onnx | latent_mean [B,128,6,6,6] | latents [B,128,6,6,6] |
-| decoder.onnx | latents [B,128,6,6,6] | volume [B,32,24,24,24] ([C,z,y,x]) |
-| decoder_mlp.onnx | points [K,3] f32 world, features [K,32] (trilinear samples of the volume) | logits [K] |
+| decoder.onnx | latents [B,128,6,6,6] | volume [B,24,24,24,32] (channel-last: [z,y,x,C]) |
+| decoder_pos.onnx | points [K,3] f32 world | axis_terms [K,3,32]: fc_p's sin/cos columns of axis a on PE(p_a) |
+| decoder_mlp.onnx | position [K,32] (sum of the 3 axis terms), features [K,32] (trilinear samples of the volume) | logits [K] |
 
 The encoder's PointNet is split at its per-cell poolings: the runtime (nbx_edge.cell_pooling) does
 the binning, the max pooling between the blocks and the scatter-mean into the grid with numba, on
@@ -16,11 +17,14 @@ rows ordered by cell, sharing the cells that overlapping crops have in common (n
 ScatterND reductions race between intra-op threads, its ScatterElements is slow).
 Restructurings against the plain trace (same
 maths, checked against the golden vectors): the pos-enc is applied as sin/cos halves of fc_pos/fc_p
-(no 60-column concat), GroupNorm is two-pass with staged means (ORT's long float32 reductions are off
-by 1e-3), and each decoder stage's nearest-upsample + GN + conv runs as a sub-pixel conv at the low
+(no 60-column concat), GroupNorm is two-pass with staged means in the fp32 graphs (ORT's long float32
+reductions are off by 1e-3; the INT8 graphs are quantized from cheaper one-shot forms), and the
+decoder runs channel-last, each stage's nearest-upsample + GN + conv as one sub-pixel conv at the low
 resolution (SubPixelUpConv).
-The decoder is split at the feature volume so that the runtime samples it its own way (a separable
-linear map for the 25^3 grid of a voxel, trilinear gathers for arbitrary points).
+The decoder is split at the feature volume so that the runtime samples it its own way, and its MLP
+at the position term: fc_p(PE(p)) is a sum of one term per axis (PE is per axis, fc_p linear), so
+for a voxel's n^3 query grid the runtime evaluates decoder_pos on the 3 n axis values only; fc_p's
+bias moves into fc_c[0]'s (both are added to the same sum).
 """
 
 from __future__ import annotations
@@ -79,13 +83,34 @@ class TwoPassGroupNorm(nn.Module):
         return y * self.weight.reshape(1, -1, 1, 1, 1) + self.bias.reshape(1, -1, 1, 1, 1)
 
 
-def _exportable(module: nn.Module) -> nn.Module:
-    """A copy of `module` with every GroupNorm replaced by TwoPassGroupNorm."""
+class FastGroupNorm(nn.Module):
+    """GroupNorm [B,C,D,H,W] as y = x * a + b from one-shot E[x], E[x^2] per group: ~1e-5 off torch
+    (ORT's one-shot float32 sums), fine for the graphs that get INT8-quantized, fewer passes over the
+    volume than TwoPassGroupNorm."""
+
+    def __init__(self, gn: nn.GroupNorm):
+        super().__init__()
+        self.num_groups, self.eps = gn.num_groups, gn.eps
+        self.weight = nn.Parameter(gn.weight.detach().reshape(1, gn.num_groups, -1).clone(), requires_grad=False)
+        self.bias = nn.Parameter(gn.bias.detach().reshape(1, gn.num_groups, -1).clone(), requires_grad=False)
+
+    def forward(self, x):
+        b, c, d, h, w = x.shape
+        g = x.reshape(b, self.num_groups, -1)
+        mean = g.mean(dim=-1, keepdim=True)
+        var = (g * g).mean(dim=-1, keepdim=True) - mean * mean
+        scale = self.weight / torch.sqrt(var + self.eps)                     # [B, G, C/G]
+        shift = self.bias - mean * scale
+        return x * scale.reshape(b, c, 1, 1, 1) + shift.reshape(b, c, 1, 1, 1)
+
+
+def _exportable(module: nn.Module, exact_norm: bool = True) -> nn.Module:
+    """A copy of `module` with every GroupNorm replaced by TwoPassGroupNorm (exact_norm) or FastGroupNorm."""
     module = copy.deepcopy(module)
     for parent in list(module.modules()):
         for name, child in list(parent.named_children()):
             if isinstance(child, nn.GroupNorm):
-                setattr(parent, name, TwoPassGroupNorm(child))
+                setattr(parent, name, TwoPassGroupNorm(child) if exact_norm else FastGroupNorm(child))
     return module
 
 
@@ -118,95 +143,153 @@ class EncoderGridGraph(nn.Module):
     """Scatter-mean feature grids [B,32,24,24,24] ([C,z,y,x]) -> latents [B,128,6,6,6] (U-Net
     encoder path)."""
 
-    def __init__(self, encoder: nt.Encoder):
+    def __init__(self, encoder: nt.Encoder, exact_norm: bool = True):
         super().__init__()
-        self.unet3d = _exportable(encoder.unet3d)
+        self.unet3d = _exportable(encoder.unet3d, exact_norm)
 
     def forward(self, grid):
         return self.unet3d(grid)
 
 
-class SubPixelUpConv(nn.Module):
-    """nearest-upsample x2 -> GroupNorm -> Conv3d 3^3 (pad 1) -> ReLU, computed at the low resolution:
-    GroupNorm commutes with the upsampling (same statistics), and the 3^3 conv of an upsampled volume
-    is, for each of the 8 output parities, a 2^3 conv of the low-res volume with summed taps (per axis
-    parity 0: (w0, w1 + w2) on (i-1, i); parity 1: (w0 + w1, w2) on (i, i+1)), i.e. a 2^3 conv of the
-    input padded by one voxel before (parity 0) or after (parity 1). 8 small convs and one interleave:
-    3.4x fewer MACs than the upsampled conv, no Resize. In the ONNX graph the asymmetric padding is the
-    Conv's own `pads` (set by `subpixel_pads` after tracing), so no Pad or Slice copies."""
+class ChannelLastGroupNorm(nn.Module):
+    """GroupNorm of a channel-last volume [B,D,H,W,C] as y = x * a + b with per-channel a, b from the
+    group statistics. exact: two-pass mean/variance, each mean staged axis by axis (<= 24 values per
+    stage: ORT's long float32 reductions are off by ~1e-3); else E[x], E[x^2] per channel over the
+    leading axes (ORT's fast path), then per group, and the affine on [B, D, H*W*C] rows with a, b
+    tiled along them (per-channel broadcasting of a channel-last tensor is ORT's slow path): for the
+    graphs that get INT8-quantized, where ~1e-5 is far below the quantisation step."""
 
-    PARITIES = [(pz, py, px) for pz in (0, 1) for py in (0, 1) for px in (0, 1)]
-
-    def __init__(self, gn: nn.Module, conv: nn.Conv3d):
+    def __init__(self, gn: nn.GroupNorm, exact: bool = True):
         super().__init__()
-        self.gn = gn
+        self.num_groups, self.eps, self.exact = gn.num_groups, gn.eps, exact
+        self.weight = nn.Parameter(gn.weight.detach().reshape(gn.num_groups, -1).clone(), requires_grad=False)
+        self.bias = nn.Parameter(gn.bias.detach().reshape(gn.num_groups, -1).clone(), requires_grad=False)
+        # an initializer of its own (`<module>.eps_sq`): to_onnx._norm_on_codes rescales it when the
+        # INT8 graph feeds this norm the uint8 codes instead of their dequantized values
+        self.register_buffer("eps_sq", torch.tensor(gn.eps, dtype=torch.float32))
+
+    @staticmethod
+    def _mean(g):
+        return g.mean(dim=5, keepdim=True).mean(dim=3, keepdim=True).mean(dim=2, keepdim=True).mean(dim=1, keepdim=True)
+
+    def forward(self, x):
+        b, d, h, w, c = x.shape
+        if self.exact:
+            g = x.reshape(b, d, h, w, self.num_groups, c // self.num_groups)
+            dev = g - self._mean(g)
+            y = dev * (self.weight / torch.sqrt(self._mean(dev * dev) + self.eps)) + self.bias
+            return y.reshape(b, d, h, w, c)
+        rows = x.reshape(b, d, h * w * c)                        # the only consumer of x (see _late_dequantize)
+
+        def group_mean(t):                                       # [B,D,HWC] -> [B,G,1]
+            return t.mean(dim=1).reshape(b, h * w, c).mean(dim=1).reshape(b, self.num_groups, -1).mean(dim=2, keepdim=True)
+
+        mean = group_mean(rows)
+        scale = self.weight / torch.sqrt(group_mean(rows * rows) - mean * mean + self.eps_sq)        # [B,G,Cg]
+        shift = self.bias - mean * scale
+        y = rows * scale.reshape(b, 1, c).repeat(1, 1, h * w) + shift.reshape(b, 1, c).repeat(1, 1, h * w)
+        return y.reshape(b, d, h, w, c)
+
+
+def _conv_cl(x, weight, bias=None, padding=0, relu=False):
+    """Conv3d (+ ReLU) of a channel-last volume [B,D,H,W,C] -> channel-last (the permutes cancel
+    against the NHWC layout onnxruntime gives its INT8 convolutions; the ReLU right after the Conv
+    fuses into it)."""
+    y = torch.nn.functional.conv3d(x.permute(0, 4, 1, 2, 3), weight, bias, padding=padding)
+    return (torch.relu(y) if relu else y).permute(0, 2, 3, 4, 1)
+
+
+class SubPixelUpConv(nn.Module):
+    """nearest-upsample x2 -> GroupNorm -> Conv3d 3^3 (pad 1) -> ReLU of a channel-last [B,n,n,n,Ci],
+    computed at the low resolution: GroupNorm commutes with the upsampling (same statistics), and the
+    3^3 conv of an upsampled volume is, for each of the 8 output parities p, a 2^3 conv of the low-res
+    volume with summed taps (per axis parity 0: (w0, w1 + w2) on (i-1, i); parity 1: (w0 + w1, w2) on
+    (i, i+1)). All 8 run as ONE 2^3 conv with 8 Co outputs on the input padded by one voxel on both
+    sides: its output j in 0..n holds parity p of fine voxel 2 (j - p) + p, so with the parity blocks
+    in reversed order (r = 1 - p) the fine volume is the interleave [j, r] -> 2 j + r (fine index
+    + 1) without its first and last slice. 3.4x fewer MACs than the upsampled conv (x (n+1)^3/n^3),
+    no Resize; the interleave moves contiguous Co-channel rows."""
+
+    def __init__(self, gn: nn.GroupNorm, conv: nn.Conv3d, exact_norm: bool = True):
+        super().__init__()
+        self.gn = ChannelLastGroupNorm(gn, exact_norm)
         w = conv.weight.detach()
         taps = torch.tensor([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], dtype=w.dtype)  # [parity, tap, k]
         wp = torch.einsum("adk,bel,cfm,oiklm->abcoidef", taps, taps, taps, w)   # [pz,py,px,Co,Ci,2,2,2]
-        self.subpixel = nn.ParameterList([nn.Parameter(wp[pz, py, px].contiguous(), requires_grad=False)
-                                          for pz, py, px in self.PARITIES])
+        self.weight = nn.Parameter(wp.flip(0, 1, 2).reshape(-1, *wp.shape[4:]).contiguous(), requires_grad=False)
         self.c_out = w.shape[0]
 
     def forward(self, x):
-        g = self.gn(x)
-        if torch.onnx.is_in_onnx_export():      # symmetric pad 1 here; subpixel_pads makes it asymmetric
-            outs = [torch.nn.functional.conv3d(g, w, padding=1) for w in self.subpixel]
-        else:
-            outs = [torch.nn.functional.conv3d(torch.nn.functional.pad(g, (1 - px, px, 1 - py, py, 1 - pz, pz)), w)
-                    for (pz, py, px), w in zip(self.PARITIES, self.subpixel)]
-        y = torch.relu(torch.stack(outs, dim=1))                     # [B, 8, Co, n, n, n]
-        b, n = y.shape[0], y.shape[-1]
-        y = y.reshape(b, 2, 2, 2, self.c_out, n, n, n)
-        return y.permute(0, 4, 5, 1, 6, 2, 7, 3).reshape(b, self.c_out, 2 * n, 2 * n, 2 * n)
-
-
-def subpixel_pads(graph) -> int:
-    """Give each traced SubPixelUpConv Conv (weight initializer `...subpixel.K`) the asymmetric pads of
-    its parity K: [1-pz, 1-py, 1-px, pz, py, px] (begin z,y,x then end z,y,x). Returns the count."""
-    from onnx import helper
-
-    count = 0
-    for node in graph.node:
-        if node.op_type != "Conv" or ".subpixel." not in node.input[1]:
-            continue
-        pz, py, px = SubPixelUpConv.PARITIES[int(node.input[1].rsplit(".", 1)[1])]
-        for a in list(node.attribute):
-            if a.name == "pads":
-                node.attribute.remove(a)
-        node.attribute.append(helper.make_attribute("pads", [1 - pz, 1 - py, 1 - px, pz, py, px]))
-        count += 1
-    return count
+        y = _conv_cl(self.gn(x), self.weight, padding=1, relu=True)          # [B, n+1, n+1, n+1, 8 Co]
+        b, m = y.shape[0], y.shape[1]
+        y = y.reshape(b, m, m, m, 2, 2, 2, self.c_out).permute(0, 1, 4, 2, 5, 3, 6, 7)
+        y = y.reshape(b, 2 * m, 2 * m, 2 * m, self.c_out)
+        return y[:, 1:-1, 1:-1, 1:-1]
 
 
 class DecoderVolumeGraph(nn.Module):
-    def __init__(self, decoder: nt.Decoder):
+    """latents [B,128,6,6,6] -> channel-last feature volume [B,24,24,24,32] ([z,y,x,C]): the U-Net
+    decoder path run channel-last end to end (sub-pixel up-convs, ChannelLastGroupNorm)."""
+
+    def __init__(self, decoder: nt.Decoder, exact_norm: bool = True):
         super().__init__()
-        self.dec = _exportable(decoder)
-        self.up = nn.ModuleList([SubPixelUpConv(d.basic_module.SingleConv1.groupnorm, d.basic_module.SingleConv1.conv)
-                                 for d in self.dec.unet3d.decoders])
+        stages = decoder.unet3d.decoders
+        self.up = nn.ModuleList([SubPixelUpConv(d.basic_module.SingleConv1.groupnorm, d.basic_module.SingleConv1.conv,
+                                                exact_norm) for d in stages])
+        self.gn = nn.ModuleList([ChannelLastGroupNorm(d.basic_module.SingleConv2.groupnorm, exact_norm) for d in stages])
+        self.conv = nn.ParameterList([nn.Parameter(d.basic_module.SingleConv2.conv.weight.detach(), requires_grad=False)
+                                      for d in stages])
+        self.final = decoder.unet3d.final_conv
 
     def forward(self, latents):
-        x = latents
-        for up, d in zip(self.up, self.dec.unet3d.decoders):
-            x = d.basic_module.SingleConv2(up(x))
-        return self.dec.unet3d.final_conv(x)
+        x = latents.permute(0, 2, 3, 4, 1)
+        for up, gn, w in zip(self.up, self.gn, self.conv):
+            x = _conv_cl(gn(up(x)), w, padding=1, relu=True)
+        return _conv_cl(x, self.final.weight, self.final.bias)
+
+
+class DecoderPosGraph(nn.Module):
+    """points [K,3] -> axis_terms [K,3,O]: axis_terms[:, a] = sin(args_a) @ W_sin_a + cos(args_a) @ W_cos_a,
+    args_a = 2^l pi q_a (l = 0..9), W_*_a fc_p's columns 6l + a (sin) / 6l + 3 + a (cos); no bias. Run
+    as two [K,30] x [30,3 O] GEMMs with block-diagonal weights (the zeros add exact zeros)."""
+
+    def __init__(self, decoder: nt.Decoder):
+        super().__init__()
+        w = decoder.fc_p.weight.detach().reshape(-1, nt.N_FREQ, 2, 3)          # [O, l, sin/cos, a]
+        o = w.shape[0]
+        eye = torch.eye(3, dtype=w.dtype)
+        # row 3l + a of _pe_args, column a' O + o: W[o, l, ., a] if a == a'
+        blocks = [torch.einsum("olb,bc->lbco", w[:, :, k, :], eye).reshape(3 * nt.N_FREQ, 3 * o) for k in (0, 1)]
+        self.w_sin = nn.Parameter(blocks[0].contiguous(), requires_grad=False)
+        self.w_cos = nn.Parameter(blocks[1].contiguous(), requires_grad=False)
+        self.o = o
+
+    def forward(self, points):
+        args = _pe_args(points)
+        return (torch.sin(args) @ self.w_sin + torch.cos(args) @ self.w_cos).reshape(-1, 3, self.o)
 
 
 class DecoderMLPGraph(nn.Module):
+    """position [K,32] (fc_p(PE(p)) - fc_p.bias, from decoder_pos), features [K,32] -> logits [K]."""
+
     def __init__(self, decoder: nt.Decoder):
         super().__init__()
         self.dec = decoder
+        self.fc_c0 = copy.deepcopy(decoder.fc_c[0])
+        with torch.no_grad():
+            self.fc_c0.bias += decoder.fc_p.bias
 
-    def forward(self, points, features):
+    def forward(self, position, features):
         d = self.dec
-        net = pe_linear(d.fc_p, points)
-        for fc_c, block in zip(d.fc_c, d.blocks):
-            net = block(net + fc_c(features))
+        net = position
+        for i, (fc_c, block) in enumerate(zip(d.fc_c, d.blocks)):
+            net = block(net + (self.fc_c0 if i == 0 else fc_c)(features))
         return d.fc_out(torch.relu(net)).squeeze(-1)
 
 
-def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet):
-    """name -> (module, example inputs, input names, output names, dynamic axes)."""
+def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, exact_norm: bool = True):
+    """name -> (module, example inputs, input names, output names, dynamic axes). exact_norm=False: the
+    cheaper GroupNorm forms, for the fp32 graphs that are INT8-quantized (not shipped as fp32)."""
     g = torch.Generator().manual_seed(0)
     n, b, k = 64, 2, 100
     lat = torch.randn(b, *nt.LATENT_SHAPE, generator=g)
@@ -219,12 +302,15 @@ def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet):
                        {"x": {0: "r"}, out: {0: "r"}})
     return {
         **specs,
-        "encoder": (EncoderGridGraph(encoder), (torch.randn(b, nt.C_DIM, nt.GRID, nt.GRID, nt.GRID, generator=g),),
+        "encoder": (EncoderGridGraph(encoder, exact_norm),
+                    (torch.randn(b, nt.C_DIM, nt.GRID, nt.GRID, nt.GRID, generator=g),),
                     ["grid"], ["latents"], {"grid": {0: "b"}, "latents": {0: "b"}}),
         "fusion": (fusion, (lat,), ["latent_mean"], ["latents"], {"latent_mean": {0: "b"}, "latents": {0: "b"}}),
-        "decoder": (DecoderVolumeGraph(decoder), (lat,), ["latents"], ["volume"],
+        "decoder": (DecoderVolumeGraph(decoder, exact_norm), (lat,), ["latents"], ["volume"],
                     {"latents": {0: "b"}, "volume": {0: "b"}}),
-        "decoder_mlp": (DecoderMLPGraph(decoder), (torch.rand(k, 3, generator=g), torch.randn(k, 32, generator=g)),
-                        ["points", "features"], ["logits"],
-                        {"points": {0: "k"}, "features": {0: "k"}, "logits": {0: "k"}}),
+        "decoder_pos": (DecoderPosGraph(decoder), (torch.rand(k, 3, generator=g),), ["points"], ["axis_terms"],
+                        {"points": {0: "k"}, "axis_terms": {0: "k"}}),
+        "decoder_mlp": (DecoderMLPGraph(decoder), (torch.randn(k, 32, generator=g), torch.randn(k, 32, generator=g)),
+                        ["position", "features"], ["logits"],
+                        {"position": {0: "k"}, "features": {0: "k"}, "logits": {0: "k"}}),
     }

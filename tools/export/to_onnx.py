@@ -2,7 +2,7 @@
 
     python tools/export/to_onnx.py --backbone CKPT --fusion CKPT --out DIR [--calib FRAMES] [--tau-occ 0.05]
 
-Writes encoder/fusion/decoder/decoder_mlp `.onnx` (fp32) and `.int8.onnx` (QDQ, calibrated on real
+Writes encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32) and `.int8.onnx` (QDQ, calibrated on real
 crops built from depth frames), and `manifest.json` (see nbx_edge/nets.py for the graphs).
 """
 
@@ -32,9 +32,10 @@ CONFIG = {"voxel_size_m": 1.0, "input_size_m": 1.2, "grid": 24, "latent_shape": 
           "frame": "network frame: y-up world, metres; volumes [C, z, y, x]"}
 # Quantized op types per graph: the convolutions (the cost). The PointNet and the decoder MLP stay fp32:
 # their 32-wide layers gained nothing measurable from INT8 here (QDQ overhead ~ the GEMM saving) and
-# lost accuracy.
+# lost accuracy. The decoder's ReLUs fold into its convs (uint8 output clamped at the zero point), so
+# that its sub-pixel interleave can move uint8 (_late_dequantize).
 QUANT_OPS = {**{g: [] for g in rt.POINTNET_GRAPHS},
-             "encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv"], "decoder_mlp": []}
+             "encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv", "Relu"], "decoder_pos": [], "decoder_mlp": []}
 CALIB_PERCENTILE = 99.999
 
 
@@ -43,13 +44,17 @@ def _files(precision: str) -> dict[str, str]:
     return {g: g + (".int8.onnx" if precision == "int8" and QUANT_OPS[g] else ".onnx") for g in rt.GRAPHS}
 
 
-def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
+def _export_fp32(encoder, decoder, fusion, out_dir: Path, exact_norm: bool = True, only=None) -> None:
+    """`<graph>.onnx` for each graph (or those in `only`); exact_norm=False: the cheaper GroupNorm
+    forms that the INT8 graphs are quantized from."""
     import onnx
     import torch
 
-    from tools.export.onnx_graphs import graph_specs, subpixel_pads
+    from tools.export.onnx_graphs import graph_specs
 
-    for name, (module, args, inputs, outputs, dynamic) in graph_specs(encoder, decoder, fusion).items():
+    for name, (module, args, inputs, outputs, dynamic) in graph_specs(encoder, decoder, fusion, exact_norm).items():
+        if only is not None and name not in only:
+            continue
         path = out_dir / f"{name}.onnx"
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")     # the TorchScript exporter's deprecation notices
@@ -57,8 +62,7 @@ def _export_fp32(encoder, decoder, fusion, out_dir: Path) -> None:
                               dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
         model = onnx.load(str(path))
         del model.graph.value_info[:]      # drop the tracer's intermediate shapes (ORT infers its own)
-        if name == "decoder":
-            assert subpixel_pads(model.graph) == 16, "expected 2 x 8 sub-pixel convs in the decoder"
+        _merge_slices(model.graph)
         onnx.checker.check_model(model)
         onnx.save(model, str(path))
 
@@ -95,6 +99,141 @@ def pool_before_dequantize(graph) -> int:
         graph.node.insert(at, dq)
         moved += 1
     return moved
+
+
+def _constants(graph) -> dict:
+    from onnx import numpy_helper
+
+    out = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    for n in graph.node:
+        if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
+            out[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
+    return out
+
+
+def _uses(graph) -> dict:
+    uses: dict[str, list] = {}
+    for n in graph.node:
+        for i in n.input:
+            uses.setdefault(i, []).append(n)
+    return uses
+
+
+def _toposort(graph) -> None:
+    ready = {i.name for i in graph.input} | {i.name for i in graph.initializer} | {""}
+    todo, order = list(graph.node), []
+    while todo:
+        rest = []
+        for n in todo:
+            (order.append(n), ready.update(n.output)) if all(i in ready for i in n.input) else rest.append(n)
+        if len(rest) == len(todo):
+            raise ValueError("graph has a cycle or a missing input")
+        todo = rest
+    del graph.node[:]
+    graph.node.extend(order)
+
+
+def _merge_slices(graph) -> int:
+    """Fold chains of constant Slices on distinct axes (the tracer's x[:, a:b, c:d, e:f], one copy
+    per axis) into one Slice. Returns the number of Slices removed."""
+    from onnx import numpy_helper
+
+    merged = 0
+    while True:
+        consts, uses = _constants(graph), _uses(graph)
+        producer = {o: n for n in graph.node for o in n.output}
+        pair = None
+        for b in graph.node:
+            a = producer.get(b.input[0]) if b.op_type == "Slice" else None
+            if (a is not None and a.op_type == "Slice" and len(uses[a.output[0]]) == 1
+                    and all(len(n.input) == 5 and all(i in consts for i in n.input[1:]) for n in (a, b))
+                    and not set(consts[a.input[3]].tolist()) & set(consts[b.input[3]].tolist())):
+                pair = a, b
+                break
+        if pair is None:
+            return merged
+        a, b = pair
+        names = []
+        for k, what in enumerate(("starts", "ends", "axes", "steps"), start=1):
+            name = f"{b.output[0]}_merged_{what}"
+            graph.initializer.append(numpy_helper.from_array(
+                np.concatenate([consts[a.input[k]], consts[b.input[k]]]).astype(np.int64), name))
+            names.append(name)
+        b.input[:] = [a.input[0], *names]
+        graph.node.remove(a)
+        merged += 1
+
+
+_DATA_MOVES = ("Reshape", "Transpose", "Slice")
+
+
+def _late_dequantize(graph) -> int:
+    """Move each per-tensor DequantizeLinear below the Reshape/Transpose/Slice chain that consumes it
+    (the sub-pixel interleave), so that chain moves uint8 instead of float32. Exact: per-tensor
+    dequantisation commutes with data movement. A DQ stops above an op whose output has several
+    consumers (onnxruntime would copy a shared DQ once per consumer), and Shape ops read the uint8
+    tensor (same shape). Returns the number of moves."""
+    consts = _constants(graph)
+    outputs = {o.name for o in graph.output}
+    moved = 0
+    while True:
+        uses = _uses(graph)
+        for dq in graph.node:
+            if dq.op_type != "DequantizeLinear" or consts.get(dq.input[1], np.zeros(2)).size != 1:
+                continue
+            nxt = uses.get(dq.output[0], [])
+            shapes = [n for n in nxt if n.op_type == "Shape"]            # the tracer's reshape targets
+            nxt = [n for n in nxt if n.op_type != "Shape"]
+            for n in shapes:
+                n.input[0] = dq.input[0]
+            if len(nxt) == 1 and nxt[0].op_type in _DATA_MOVES and nxt[0].input[0] == dq.output[0] \
+                    and dq.output[0] not in outputs and nxt[0].output[0] not in outputs \
+                    and len([n for n in uses.get(nxt[0].output[0], []) if n.op_type != "Shape"]) == 1:
+                mv, y = nxt[0], nxt[0].output[0]
+                mv.input[0], mv.output[0] = dq.input[0], y + "_u8"
+                dq.input[0], dq.output[0] = y + "_u8", y
+                moved += 1
+                break
+        else:
+            _toposort(graph)
+            return moved
+
+
+def _norm_on_codes(graph) -> int:
+    """Feed each ChannelLastGroupNorm that reads a dequantized tensor the uint8 codes instead (a Cast):
+    GroupNorm is invariant to x = s (q - zp) but for its eps, which becomes eps / s^2 (the norm's
+    `eps_sq` input, given an initializer of its own). Saves the DequantizeLinear, which onnxruntime
+    runs once per consumer of the norm's input. Returns the number of norms changed."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    consts, uses = _constants(graph), _uses(graph)
+    eps_inits = {i.name for i in graph.initializer if i.name.endswith(".eps_sq")}
+    for n in graph.node:                                    # the tracer shares equal initializers via Identity
+        if n.op_type == "Identity" and n.input[0] in eps_inits:
+            consts[n.output[0]] = consts[n.input[0]]
+            eps_inits.add(n.output[0])
+    changed = 0
+    for k, dq in enumerate(list(graph.node)):
+        if dq.op_type != "DequantizeLinear" or consts.get(dq.input[1], np.zeros(2)).size != 1:
+            continue
+        readers = [n for n in uses.get(dq.output[0], []) if n.op_type != "Shape"]
+        if len(readers) != 1 or readers[0].op_type != "Reshape":
+            continue
+        scope = readers[0].name.rsplit("/", 1)[0] + "/"                     # "/gn.1/" of "/gn.1/Reshape"
+        adds = [n for n in graph.node if n.name.startswith(scope) and set(n.input) & eps_inits]
+        if len(adds) != 1:
+            continue
+        slot = next(j for j, i in enumerate(adds[0].input) if i in eps_inits)
+        scale = np.float32(consts[dq.input[1]].reshape(()))
+        name = scope.strip("/").replace("/", ".") + ".eps_codes"
+        eps = consts[adds[0].input[slot]] / (scale * scale)
+        graph.initializer.append(numpy_helper.from_array(eps.astype(np.float32), name))
+        adds[0].input[slot] = name
+        graph.node.remove(dq)
+        graph.node.insert(k, helper.make_node("Cast", [dq.input[0]], [dq.output[0]], name=dq.name + "_codes",
+                                              to=TensorProto.FLOAT))
+        changed += 1
+    return changed
 
 
 def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> dict:
@@ -161,7 +300,8 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int 
             q = rt.grid_queries(fc.voxel_lo[b:b + 1]).reshape(1, -1, 3)
             q = q[:, rng.choice(q.shape[1], mlp_points, replace=False)]
             feat = rt.sample_volume(nets.feature_volume(fused), (q - lo[:, None]) / (hi - lo)[:, None])
-            feeds["decoder_mlp"].append({"points": q[0], "features": feat[0]})
+            feeds["decoder_pos"].append({"points": q[0]})
+            feeds["decoder_mlp"].append({"position": nets.position_terms(q[0]), "features": feat[0]})
     return feeds
 
 
@@ -177,25 +317,33 @@ def _quiet_root_logger():
         logger.setLevel(level)
 
 
-def _quantize(out_dir: Path, feeds: dict, progress: bool) -> None:
-    import onnx
+def _quantize(nets_torch: tuple, out_dir: Path, feeds: dict, progress: bool) -> None:
+    """`<graph>.int8.onnx` for the graphs with QUANT_OPS, quantized from their cheap-GroupNorm fp32 form."""
     import onnxruntime as ort
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     ort.set_default_logger_severity(3)     # quiet the calibration sessions' warnings
-    for g in (g for g in rt.GRAPHS if QUANT_OPS[g]):
-        with tempfile.TemporaryDirectory() as tmp, _quiet_root_logger():
-            quantize_static(str(out_dir / f"{g}.onnx"), str(out_dir / f"{g}.int8.onnx"),
-                            _Reader(feeds[g], f"calibrating {g}", progress),
-                            quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
-                            weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=QUANT_OPS[g],
-                            calibrate_method=CalibrationMethod.Percentile,
-                            extra_options={"WeightSymmetric": True, "CalibPercentile": CALIB_PERCENTILE,
-                                           "CalibTempDir": tmp})
-        model = onnx.load(str(out_dir / f"{g}.int8.onnx"))
-        if pool_before_dequantize(model.graph):
-            onnx.checker.check_model(model)
-            onnx.save(model, str(out_dir / f"{g}.int8.onnx"))
+    graphs = [g for g in rt.GRAPHS if QUANT_OPS[g]]
+    with tempfile.TemporaryDirectory() as src:
+        _export_fp32(*nets_torch, Path(src), exact_norm=False, only=graphs)
+        for g in graphs:
+            _quantize_one(Path(src) / f"{g}.onnx", out_dir / f"{g}.int8.onnx", g, feeds[g], progress)
+
+
+def _quantize_one(src: Path, dst: Path, g: str, feeds: list, progress: bool) -> None:
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    with tempfile.TemporaryDirectory() as tmp, _quiet_root_logger():
+        quantize_static(str(src), str(dst), _Reader(feeds, f"calibrating {g}", progress),
+                        quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=QUANT_OPS[g],
+                        calibrate_method=CalibrationMethod.Percentile,
+                        extra_options={"WeightSymmetric": True, "CalibPercentile": CALIB_PERCENTILE,
+                                       "CalibTempDir": tmp})
+    model = onnx.load(str(dst))
+    if pool_before_dequantize(model.graph) + _late_dequantize(model.graph) + _norm_on_codes(model.graph):
+        onnx.checker.check_model(model)
+        onnx.save(model, str(dst))
 
 
 def int8_agreement(fp32: rt.Nets, int8: rt.Nets, frames, tau_occ: float) -> dict:
@@ -276,7 +424,7 @@ def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, 
     if not int8:
         return _write_manifest(out_dir, ["fp32"], tau_occ, extra)
 
-    _quantize(out_dir, _calibration_feeds(fp32, cal), progress)
+    _quantize((encoder, decoder, fusion_net), out_dir, _calibration_feeds(fp32, cal), progress)
     _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
     q8 = rt.Nets.load(out_dir, "int8", threads=threads)
     extra["int8"] = {"quantization": {"format": "QDQ", "activations": "uint8 asymmetric", "weights":
