@@ -138,6 +138,33 @@ def test_reset_reboot_and_link_loss_in_the_buffer():
         link.stop()
 
 
+def test_messages_later_than_reboot_s_are_no_reboot():
+    """Reordered messages more than reboot_s late (a second radio path) are dropped as out of
+    order; the pose history stays (it used to be cleared as if the autopilot had rebooted)."""
+    link = MavlinkLink("udpin:127.0.0.1:0", MavlinkConfig(request_streams=False))
+    inj = Injector(link.link.port.getsockname()[1])
+    try:
+        inj.heartbeat()
+        for k in range(100):  # 2 s at 50 Hz
+            inj.odometry(20.0 + 0.02 * k, truth(20.0 + 0.02 * k))
+        _drain(link, 0.3)
+        inj.odometry(20.0 + 0.02 * 40, WILD)  # 1.2 s late
+        inj.odometry(20.0 + 0.02 * 41, WILD)  # and its successor, also late
+        for k in range(100, 150):
+            inj.odometry(20.0 + 0.02 * k, truth(20.0 + 0.02 * k))
+        _drain(link, 0.3)
+        d, b = link.decoder, link.buffer
+        assert d.discontinuities == 0 and d.epoch == 0
+        assert d.rejected["out_of_order"] == 2
+        for t in (20.5, 20.81, 21.99, 22.5):  # before, at, across and after the late ones
+            q = b.query(t)
+            assert q.ok, (t, q.reason)
+            np.testing.assert_allclose(q.position_ned, truth(t), atol=1e-6)
+    finally:
+        inj.close()
+        link.stop()
+
+
 # --- a whole run: depth over a FIFO, poses from the injector, faults on the link ----------------
 OFFSET_S = 1000.0  # autopilot boot clock = our clock + 1000 s
 

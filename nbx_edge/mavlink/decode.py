@@ -6,7 +6,11 @@ ATTITUDE_QUATERNION, with ATTITUDE (Euler angles) as fallback when no quaternion
 ODOMETRY wins when both kinds arrive. The buffer keeps the autopilot's own stamps (time_usec /
 time_boot_ms, seconds): they are monotonic per stream, and the link maps a frame's stamp to that
 clock at query time with the best :class:`TimeSync` estimate so far. A stamp going back by more
-than ``reboot_s`` is a reboot (new epoch, time sync reset). Only the autopilot's messages are used.
+than ``reboot_s`` starts a reboot candidate: it and the stamps that follow it on the restarted clock
+are held back; once they span ``reboot_confirm_s`` (autopilot time) with no message continuing the
+old clock, it is a reboot (new epoch, time sync reset, the held samples applied in order). A message
+continuing the old clock first shows that the held ones were late (reordered): they are dropped as
+out of order and the pose history is kept. Only the autopilot's messages are used.
 """
 
 from __future__ import annotations
@@ -73,10 +77,11 @@ class PoseDecoder:
     """Feeds pose messages into a :class:`PoseBuffer`; counts what it rejects and why."""
 
     def __init__(self, buffer: PoseBuffer, timesync: TimeSync | None = None, reboot_s: float = 0.5,
-                 quaternion_timeout_s: float = 2.0, odometry_timeout_s: float = 1.0):
+                 quaternion_timeout_s: float = 2.0, odometry_timeout_s: float = 1.0, reboot_confirm_s: float = 0.1):
         self.buffer = buffer
         self.timesync = timesync or TimeSync()
         self.reboot_s = reboot_s
+        self.reboot_confirm_s = reboot_confirm_s
         self.quaternion_timeout_s = quaternion_timeout_s
         self.odometry_timeout_s = odometry_timeout_s
         self.vehicle: Vehicle | None = None
@@ -86,6 +91,7 @@ class PoseDecoder:
         self.received: Counter = Counter()
         self.last_receive_s: dict[str, float] = {}
         self._last_remote: dict[str, float] = {}
+        self._held: dict[str, list] = {}  # per stream: [(remote_s, receive_s, apply)] on a restarted clock
         self._reset_counter: int | None = None
         self._last_attitude: tuple[float, np.ndarray] | None = None
 
@@ -109,19 +115,51 @@ class PoseDecoder:
         return src == (self.vehicle.system_id, self.vehicle.component_id)
 
     # -- time ---------------------------------------------------------------------------------
-    def _stamp(self, name: str, remote_s: float, receive_s: float) -> float | None:
-        """remote_s if usable (updates reboot detection and the time sync); None if out of order."""
+    def _accept(self, name: str, remote_s: float, receive_s: float, apply):
+        """Route one decoded sample by its stamp: ``apply(remote_s)`` now (in order), later (held on a
+        possibly restarted clock, see the module docstring) or never (out of order). Returns what
+        ``apply`` returned, or None."""
         last = self._last_remote.get(name)
+        held = self._held.get(name)
+        if held is not None:
+            if remote_s > last - self.reboot_s:  # the old clock goes on: the held ones were late
+                self.rejected["out_of_order"] += len(held)
+                del self._held[name]
+            elif remote_s <= held[-1][0]:
+                self.rejected["out_of_order"] += 1
+                return None
+            else:
+                held.append((remote_s, receive_s, apply))
+                return self._confirm_reboot(name)
         if last is not None and remote_s < last - self.reboot_s:
-            self._discontinuity()
-            self.timesync.reset()
-            self._last_remote.clear()
-        elif last is not None and remote_s <= last:
+            self._held[name] = [(remote_s, receive_s, apply)]
+            return self._confirm_reboot(name)
+        if last is not None and remote_s <= last:
             self.rejected["out_of_order"] += 1
             return None
         self._last_remote[name] = remote_s
         self.timesync.observe(remote_s, receive_s)
-        return remote_s
+        return apply(remote_s)
+
+    def _confirm_reboot(self, name: str):
+        """A reboot once the held stamps of `name` span reboot_confirm_s: new epoch, time sync reset,
+        the samples held on every stream applied in arrival order (returns the last one's result);
+        else None (still held)."""
+        held = self._held[name]
+        if held[-1][0] - held[0][0] < self.reboot_confirm_s:
+            return None
+        samples = sorted(((r, n, rc, ap) for n, h in self._held.items() for r, rc, ap in h), key=lambda x: x[2])
+        self._held.clear()
+        self._discontinuity()
+        self.timesync.reset()
+        self._last_remote.clear()
+        self._reset_counter = None  # the estimator restarted with the autopilot: one discontinuity
+        out = None
+        for remote_s, n, receive_s, apply in samples:
+            self._last_remote[n] = remote_s
+            self.timesync.observe(remote_s, receive_s)
+            out = apply(remote_s)
+        return out
 
     def _event(self, t: float, p, q, source: str) -> PoseEvent:
         return PoseEvent(self.timesync.to_local(t), p, q, source, self.epoch, t)
@@ -172,14 +210,13 @@ class PoseDecoder:
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5):
             self.rejected["not_finite"] += 1
             return None
-        epoch = self.epoch
-        t = self._stamp("ODOMETRY", msg.time_usec * 1e-6, receive_s)
-        if t is None:  # a late message's old reset_counter is no reset
-            return None
-        if self._reset_counter is not None and msg.reset_counter != self._reset_counter and self.epoch == epoch:
-            self._discontinuity()  # (a reboot that also restarts the counter is one discontinuity)
-        self._reset_counter = msg.reset_counter
-        q = q / np.linalg.norm(q)
+        return self._accept("ODOMETRY", msg.time_usec * 1e-6, receive_s,
+                            lambda t: self._apply_odometry(t, p, q / np.linalg.norm(q), int(msg.reset_counter)))
+
+    def _apply_odometry(self, t: float, p: np.ndarray, q: np.ndarray, reset_counter: int) -> PoseEvent:
+        if self._reset_counter is not None and reset_counter != self._reset_counter:
+            self._discontinuity()  # EKF reset (a late message's old counter never gets here: out of order)
+        self._reset_counter = reset_counter
         self.buffer.add_pose(t, p, q, self.epoch)
         return self._event(t, p, q, "ODOMETRY")
 
@@ -188,9 +225,10 @@ class PoseDecoder:
         if not np.all(np.isfinite(p)):
             self.rejected["not_finite"] += 1
             return None
-        t = self._stamp("LOCAL_POSITION_NED", msg.time_boot_ms * 1e-3, receive_s)
-        if t is None:
-            return None
+        return self._accept("LOCAL_POSITION_NED", msg.time_boot_ms * 1e-3, receive_s,
+                            lambda t: self._apply_position(t, p))
+
+    def _apply_position(self, t: float, p: np.ndarray) -> PoseEvent | None:
         self.buffer.add_position(t, p, self.epoch)
         if self._last_attitude is None or abs(t - self._last_attitude[0]) > self.buffer.max_gap_s:
             return None
@@ -201,10 +239,9 @@ class PoseDecoder:
         if not (np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5):
             self.rejected["not_finite"] += 1
             return None
-        t = self._stamp(name, remote_s, receive_s)
-        if t is None:
-            return None
-        q = q / np.linalg.norm(q)
+        return self._accept(name, remote_s, receive_s, lambda t: self._apply_attitude(t, q / np.linalg.norm(q)))
+
+    def _apply_attitude(self, t: float, q: np.ndarray) -> None:
         self.buffer.add_attitude(t, q, self.epoch)
         self._last_attitude = (t, q)
         return None
