@@ -28,11 +28,20 @@ def test_header_roundtrip_and_errors():
     h = rs.parse_header(buf[:64])
     assert (h["width"], h["height"], h["sequence"], h["stamp_ns"]) == (8, 6, 7, 123_456_789)
     assert h["depth_scale_m"] == pytest.approx(0.00025) and h["intrinsics"] == INTR
+    assert buf[4] == 2 and h["payload_crc32"] is not None
     bad = bytearray(buf[:64])
     bad[4] = 9
     with pytest.raises(rs.HeaderError, match="version 9"):
         rs.parse_header(bytes(bad))
     bad = bytearray(buf[:64])
+    bad[52] = 1
+    with pytest.raises(rs.HeaderError, match="header_crc32"):  # version 2: any changed byte
+        rs.parse_header(bytes(bad))
+    v1 = rs.pack_frame(frame(1), stamp_ns=123_456_789, depth_scale_m=0.00025, intrinsics=INTR, sequence=7, version=1)
+    assert v1[4] == 1 and v1[56:64] == bytes(8) and v1[64:] == buf[64:]  # an old writer's frame: still read
+    assert {k: v for k, v in rs.parse_header(v1[:64]).items() if k != "payload_crc32"} == \
+        {k: v for k, v in h.items() if k != "payload_crc32"}
+    bad = bytearray(v1[:64])
     bad[52] = 1
     with pytest.raises(rs.HeaderError, match="payload_bytes"):
         rs.parse_header(bytes(bad))
@@ -64,7 +73,7 @@ def test_fifo_stream_resync_and_writer_return(tmp_path):
             if garbage:
                 os.write(fd, b"\x00junk NBX")  # bytes that are not a frame
                 bad = bytearray(rs.pack_frame(frame(0)))
-                bad[4] = 2  # a header from an unknown version: skipped whole
+                bad[4] = 9  # a header from an unknown version: skipped whole
                 os.write(fd, bytes(bad[:64]))
             os.write(fd, rs.pack_frame(frame(k), stamp_ns=int(1e9 * (100 + k)), intrinsics=INTR, sequence=k))
         os.close(fd)

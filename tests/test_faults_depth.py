@@ -134,6 +134,53 @@ def test_reader_survives_stalls_garbage_truncation_and_vanishing(tmp_path):
     assert src.source.bad_frames >= 2 and src.source.skipped_bytes >= 5000
 
 
+def test_checksums_drop_corrupt_frames_and_lose_nothing_else(tmp_path):
+    """Version-2 frames carry CRCs: a frame with flipped pixels is dropped, a header with plausible
+    but wrong fields (a taller frame, payload_bytes to match) does not swallow the frames after it,
+    a frame torn without the writer closing costs only itself; an old writer's version-1 frame is
+    still read."""
+    import os
+    import threading
+    import time
+
+    from nbx_edge.depth import get_source
+    from nbx_edge.depth import rawstream as rs
+
+    fifo = tmp_path / "d.fifo"
+    os.mkfifo(fifo)
+    src = get_source(f"fifo:{fifo}")
+    frames = {k: small_depth(k) for k in range(8)}
+    pk = {k: rs.pack_frame(frames[k], int(1e9 * (50 + k)), 0.001, SMALL, k, version=1 if k == 5 else 2)
+          for k in frames}
+    flipped = bytearray(pk[1])
+    flipped[64 + 1000] ^= 0x10  # one depth bit
+    taller = bytearray(pk[2])
+    taller[12:16] = (480).to_bytes(4, "little")  # height 48 -> 480
+    taller[52:56] = (64 * 480 * 2).to_bytes(4, "little")  # and a payload_bytes that agrees
+
+    def writer():
+        fd = os.open(fifo, os.O_WRONLY)
+        for data in (pk[0], bytes(flipped), bytes(taller), pk[3], pk[4], pk[5], pk[6][:1000], pk[7]):
+            os.write(fd, data)
+        time.sleep(1.5)  # stays open: nothing may wait for the end of the stream
+        os.close(fd)
+
+    src.open()
+    th = threading.Thread(target=writer, daemon=True)
+    th.start()
+    got, end = [], time.monotonic() + 1.2
+    while len(got) < 5 and time.monotonic() < end:
+        f = src.read(0.1)
+        if f is not None:
+            got.append(f)
+    th.join(10)
+    src.close()
+    assert [f.sequence for f in got] == [0, 3, 4, 5, 7]
+    for f in got:
+        np.testing.assert_array_equal(f.depth, frames[f.sequence])
+    assert src.bad_payloads == 2 and src.bad_frames == 3  # flipped, torn; the taller header
+
+
 # --- a run with a faulty camera stream (poses are clean) -----------------------------------------
 OFFSET_S = 500.0
 
@@ -210,7 +257,7 @@ def test_non_finite_intrinsics_in_a_header_are_refused(offset, value):
 
     from nbx_edge.depth import rawstream as rs
 
-    buf = bytearray(rs.pack_frame(small_depth(0), 1, 0.001, SMALL, 1))
+    buf = bytearray(rs.pack_frame(small_depth(0), 1, 0.001, SMALL, 1, version=1))  # v2: the header CRC catches it
     struct.pack_into("<f", buf, offset, value)
     if offset in (36, 40) and value != value:  # NaN focal length: "no intrinsics", the configured ones
         assert rs.parse_header(bytes(buf[:64]))["intrinsics"] is None
