@@ -10,7 +10,11 @@ unsigned length L (1 <= L <= 64 MiB), then L bytes of UTF-8 JSON.
   request:  {"id": <int>, "method": "is_free" | "is_free_batch" | "occupancy" | "stats" | "ping",
              "params": {...}}
   response: {"id": <same>, "result": ...} or {"id": ..., "error": {"code": C, "message": M}}
-  C is one of "bad_request", "too_large", "unknown_method", "internal".
+  C is one of "bad_request", "too_large", "unknown_method", "internal", "busy".
+At most ``max_connections`` connections are served at once (one thread each); one more gets a
+single "busy" error (id null) and is closed. A message must arrive whole within
+``message_timeout_s`` of its length prefix, else its connection is closed (a stalled sender
+cannot hold a thread and a buffer forever); between messages a connection may idle.
 Arrays travel as {"__ndarray__": {"dtype": "<f8", "shape": [...], "data": <base64 of the bytes>}}
 (dtypes <f8, <f4, <i8, |u1, |b1), so answers are bit-identical to the in-process ``Edge``.
 params: is_free {"segment": [2,3], "radius": float, "unknown_is_free": bool};
@@ -39,6 +43,8 @@ log = logging.getLogger(__name__)
 
 MAX_MESSAGE_BYTES = 64 << 20
 MAX_POINTS = 2_000_000
+MAX_CONNECTIONS = 16
+MESSAGE_TIMEOUT_S = 10.0
 DTYPES = {"<f8", "<f4", "<i8", "|u1", "|b1"}
 _LEN = struct.Struct(">I")
 
@@ -118,9 +124,16 @@ def send_message(sock: socket.socket, obj) -> None:
     sock.sendall(_LEN.pack(len(body)) + body)
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+def _recv_exact(sock: socket.socket, n: int, deadline: float | None = None) -> bytes | None:
+    """n bytes (None at a clean end of stream before the first); deadline: time.monotonic() by
+    which all must have arrived (socket.timeout otherwise)."""
     chunks, got = [], 0
     while got < n:
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise socket.timeout(f"message not complete within its deadline ({got} of {n} bytes)")
+            sock.settimeout(left)
         c = sock.recv(min(n - got, 1 << 20))
         if not c:
             if got == 0:
@@ -131,15 +144,25 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
     return b"".join(chunks)
 
 
-def recv_message(sock: socket.socket, max_bytes: int = MAX_MESSAGE_BYTES):
-    """Next JSON message, None at a clean end of stream. Raises ValueError for a bad length."""
-    head = _recv_exact(sock, 4)
+def recv_message(sock: socket.socket, max_bytes: int = MAX_MESSAGE_BYTES, body_timeout_s: float | None = None):
+    """Next JSON message, None at a clean end of stream. Raises OverflowError for a bad length;
+    body_timeout_s: the whole message must arrive within this long of its first byte
+    (socket.timeout otherwise; the socket is blocking again afterwards)."""
+    head = _recv_exact(sock, 1)
     if head is None:
         return None
-    (n,) = _LEN.unpack(head)
-    if n == 0 or n > max_bytes:
-        raise OverflowError(f"message length {n} outside 1..{max_bytes}")
-    body = _recv_exact(sock, n)
+    deadline = None if body_timeout_s is None else time.monotonic() + body_timeout_s
+    try:
+        head += _recv_exact(sock, 3, deadline) or b""
+        if len(head) < 4:
+            raise ConnectionError("connection closed inside a message")
+        (n,) = _LEN.unpack(head)
+        if n == 0 or n > max_bytes:
+            raise OverflowError(f"message length {n} outside 1..{max_bytes}")
+        body = _recv_exact(sock, n, deadline)
+    finally:
+        if deadline is not None:
+            sock.settimeout(None)
     if body is None:
         raise ConnectionError("connection closed inside a message")
     msg = json.loads(body)
@@ -182,29 +205,64 @@ class _Handler(socketserver.BaseRequestHandler):
         sock = self.request
         while True:
             try:
-                req = recv_message(sock, service.max_message_bytes)
+                req = recv_message(sock, service.max_message_bytes, service.message_timeout_s)
             except OverflowError as e:
                 send_message(sock, {"id": None, "error": {"code": "too_large", "message": str(e)}})
                 return
             except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:  # (nested too deep)
                 send_message(sock, {"id": None, "error": {"code": "bad_request", "message": f"not JSON: {e}"}})
                 continue
-            except (ConnectionError, OSError):
+            except (ConnectionError, OSError):  # also socket.timeout: a stalled message
                 return
             if req is None:
                 return
             send_message(sock, service.answer(req))
 
 
+class _Capped:
+    """ThreadingMixIn servers with at most service.max_connections handler threads."""
+
+    def process_request(self, request, client_address):
+        service = self.service  # type: ignore[attr-defined]
+        if not service._slots.acquire(blocking=False):
+            service.connections_refused += 1
+            try:
+                request.settimeout(0.5)
+                send_message(request, {"id": None, "error": {
+                    "code": "busy", "message": f"{service.max_connections} connections already open"}})
+            except OSError:
+                pass
+            self.shutdown_request(request)  # type: ignore[attr-defined]
+            return
+        try:
+            super().process_request(request, client_address)  # type: ignore[misc]
+        except BaseException:
+            service._slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)  # type: ignore[misc]
+        finally:
+            self.service._slots.release()  # type: ignore[attr-defined]
+
+
 class QueryService:
     """Serves an Edge-like object (``is_free``, ``is_free_batch``, ``occupancy``, ``stats``)."""
 
     def __init__(self, edge, address: str | None = None, max_message_bytes: int = MAX_MESSAGE_BYTES,
-                 max_points: int = MAX_POINTS):
+                 max_points: int = MAX_POINTS, max_connections: int = MAX_CONNECTIONS,
+                 message_timeout_s: float = MESSAGE_TIMEOUT_S):
+        if max_connections < 1 or not message_timeout_s > 0:
+            raise ValueError(f"need max_connections >= 1 and message_timeout_s > 0, got {max_connections}, "
+                             f"{message_timeout_s}")
         self.edge = edge
         self.address = address or default_address()
         self.kind, self.target = parse_address(self.address)
         self.max_message_bytes, self.max_points = max_message_bytes, max_points
+        self.max_connections, self.message_timeout_s = int(max_connections), float(message_timeout_s)
+        self._slots = threading.BoundedSemaphore(self.max_connections)
+        self.connections_refused = 0
         self.requests = 0
         self.errors = 0
         self.latency_s = 0.0  # of the last request
@@ -312,9 +370,12 @@ class QueryService:
                     os.unlink(path)  # stale socket of a dead process
                 finally:
                     probe.close()
+            class _Unix(_Capped, socketserver.ThreadingUnixStreamServer):
+                pass
+
             old = os.umask(0o177)
             try:
-                server = socketserver.ThreadingUnixStreamServer(path, _Handler)
+                server = _Unix(path, _Handler)
             finally:
                 os.umask(old)
             os.chmod(path, 0o600)
@@ -322,7 +383,7 @@ class QueryService:
             host, port = self.target
             family = socket.AF_INET6 if ":" in host else socket.AF_INET
 
-            class _TCP(socketserver.ThreadingTCPServer):
+            class _TCP(_Capped, socketserver.ThreadingTCPServer):
                 address_family = family
                 allow_reuse_address = True
 
@@ -364,8 +425,14 @@ class EdgeClient:
     def call(self, method: str, **params):
         with self._lock:
             self._id += 1
-            send_message(self.sock, {"id": self._id, "method": method, "params": params})
-            resp = recv_message(self.sock)
+            try:
+                send_message(self.sock, {"id": self._id, "method": method, "params": params})
+            except (BrokenPipeError, ConnectionResetError):
+                resp = recv_message(self.sock)  # the service's last word before it closed ("busy")
+                if resp is None or "error" not in resp:
+                    raise
+            else:
+                resp = recv_message(self.sock)
         if resp is None:
             raise ConnectionError(f"service at {self.address} closed the connection")
         if "error" in resp:

@@ -132,3 +132,58 @@ def test_tcp_loopback_only(edge):
 def test_refuses_a_live_socket(service, edge):
     with pytest.raises(OSError, match="in use"):
         QueryService(edge, service.address).start()
+
+
+def _read_reply(sock):
+    n = struct.unpack(">I", sock.recv(4))[0]
+    buf = b""
+    while len(buf) < n:
+        buf += sock.recv(n - len(buf))
+    return json.loads(buf)
+
+
+def test_connection_cap_and_stalled_senders(edge, tmp_path):
+    """At most max_connections are served (one more gets "busy" and is closed); a sender that
+    stalls inside a message is cut off after message_timeout_s and frees its slot; idling between
+    messages is fine."""
+    import time
+
+    svc = QueryService(edge, f"unix:{tmp_path / 'cap.sock'}", max_connections=3, message_timeout_s=0.5).start()
+    socks = []
+    try:
+        for _ in range(3):
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(10)
+            s.connect(svc.target)
+            assert _raw(s, b'{"id": 1, "method": "ping"}')["result"] == "pong"
+            socks.append(s)
+        extra = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        extra.settimeout(10)
+        extra.connect(svc.target)
+        assert _read_reply(extra)["error"]["code"] == "busy"
+        assert extra.recv(1) == b"" and svc.connections_refused == 1
+        extra.close()
+        with pytest.raises(ServiceError, match="busy"), nbx_edge.connect(svc.address) as c:
+            c.ping()
+        # A stalled sender: half a message, then nothing. Cut off, not waited for.
+        t0 = time.monotonic()
+        socks[0].sendall(struct.pack(">I", 100) + b'{"id": 2, "meth')
+        assert socks[0].recv(1) == b""
+        assert time.monotonic() - t0 < 5.0
+        socks[0].close()
+        # Its slot is free again (the handler thread may take a moment to finish).
+        for _ in range(50):
+            try:
+                with nbx_edge.connect(svc.address) as c:
+                    assert c.ping()
+                break
+            except ServiceError:
+                time.sleep(0.05)
+        else:
+            raise AssertionError("the stalled connection's slot was never freed")
+        time.sleep(1.0)  # longer than message_timeout_s, between messages: still served
+        assert _raw(socks[1], b'{"id": 3, "method": "ping"}')["result"] == "pong"
+    finally:
+        for s in socks:
+            s.close()
+        svc.stop()
