@@ -73,26 +73,29 @@ def test_rerequests_streams_that_stop(tmp_path):
         _check_pose_matches(link, traj, t0)
 
 
+FAULT_AT_S = 2.5  # flight time of a fault: late enough that a loaded machine has the streams going
+
+
 def test_odometry_reset_counter_is_a_discontinuity(tmp_path):
-    with fake_autopilot(tmp_path, "px4", extra=("--reset-at", "1.0")) as (link, t0, record, traj):
-        assert poll_until(link, lambda: link.decoder.discontinuities >= 1, 10.0)
-        assert poll_until(link, lambda: link.latest_pose_stamp > t0 + 1.5, 5.0)
+    with fake_autopilot(tmp_path, "px4", extra=("--reset-at", str(FAULT_AT_S))) as (link, t0, record, traj):
+        assert poll_until(link, lambda: link.decoder.discontinuities >= 1, 10.0 + FAULT_AT_S)
+        assert poll_until(link, lambda: link.latest_pose_stamp > t0 + FAULT_AT_S + 0.5, 5.0)
         # A frame stamped at the reset has no pose: the brackets straddle it.
-        ts = [t0 + 1.0 + k * 0.002 for k in range(-20, 21)]
+        ts = [t0 + FAULT_AT_S + k * 0.002 for k in range(-20, 21)]
         reasons = {link.pose_at(t).reason for t in ts}
         assert pb.DISCONTINUITY in reasons
-        q = link.pose_at(t0 + 1.3)
-        p_exp, _ = expected_pose(traj, t0, t0 + 1.3)
+        q = link.pose_at(t0 + FAULT_AT_S + 0.3)
+        p_exp, _ = expected_pose(traj, t0, t0 + FAULT_AT_S + 0.3)
         tol = 0.01 + 1.2 * (link.timesync.rtt_s or 0.0) / 2
         assert q.ok and np.linalg.norm(q.position_ned - (p_exp + [5.0, 0, 0])) < tol  # the jumped estimate
 
 
 def test_autopilot_reboot_resyncs_clock(tmp_path):
-    with fake_autopilot(tmp_path, "ardupilot", extra=("--reboot-at", "1.0")) as (link, t0, record, traj):
-        assert poll_until(link, lambda: link.decoder.discontinuities >= 1, 10.0)
-        assert poll_until(link, lambda: link.latest_pose_stamp > t0 + 2.0 and link.timesync.synced, 5.0)
+    with fake_autopilot(tmp_path, "ardupilot", extra=("--reboot-at", str(FAULT_AT_S))) as (link, t0, record, traj):
+        assert poll_until(link, lambda: link.decoder.discontinuities >= 1, 10.0 + FAULT_AT_S)
+        assert poll_until(link, lambda: link.latest_pose_stamp > t0 + FAULT_AT_S + 1.0 and link.timesync.synced, 5.0)
         # After the reboot the boot clock restarted at 0: offset = -(reboot time on our clock).
-        assert abs(link.timesync.offset_s + (t0 + 1.0)) <= link.timesync.rtt_s / 2 + 1e-3
+        assert abs(link.timesync.offset_s + (t0 + FAULT_AT_S)) <= link.timesync.rtt_s / 2 + 1e-3
         _check_pose_matches(link, traj, t0)
 
 
