@@ -233,6 +233,9 @@ class Nets:
         so.graph_optimization_level = levels[optimization]
         so.log_severity_level = 3
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+        # no CPU memory arena: input shapes change every frame, and the arena kept each new largest
+        # request for good (soak RSS at frame 100: 555 MiB with it, 354 without; ~6% slower per frame)
+        so.enable_cpu_mem_arena = False
         sessions = {g: ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
                     for g in GRAPHS if g != "decoder_mlp"}
         so.intra_op_num_threads = 1
