@@ -203,7 +203,8 @@ class Nets:
     def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
              spinning: bool = False, optimization: str = "all", verify: bool = True) -> "Nets":
         """Open `model_dir` (default: `default_model_dir()`), verify the manifest hashes, create and
-        warm up the sessions. precision: "int8" (static QDQ) or "fp32"; threads: ORT intra-op threads;
+        warm up the sessions. precision: "int8" (static QDQ) or "fp32"; threads: ORT intra-op threads
+        (decoder_mlp: that many 1-thread sessions over interleaved chunks instead);
         spinning: let idle ORT threads spin (lower latency, burns CPU); optimization: ORT graph
         optimisation level "basic" | "extended" | "all"."""
         import onnxruntime as ort
