@@ -234,9 +234,10 @@ class Nets:
         so.graph_optimization_level = levels[optimization]
         so.log_severity_level = 3
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-        # no CPU memory arena: input shapes change every frame, and the arena kept each new largest
-        # request for good (soak RSS at frame 100: 555 MiB with it, 354 without; ~6% slower per frame)
-        so.enable_cpu_mem_arena = False
+        # keep ORT's CPU memory arena (the default): without it every intermediate tensor is a malloc from
+        # several threads and glibc's heaps fragment; soak (tools/soak.py --max-voxels 400 --threads 2),
+        # RSS at frames 0/60/120: arena 365/606/607 MiB (flat after frame 60), no arena 265/850/1303 MiB
+        so.enable_cpu_mem_arena = True
         sessions = {g: ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
                     for g in GRAPHS if g != "decoder_mlp"}
         so.intra_op_num_threads = 1
