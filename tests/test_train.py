@@ -132,6 +132,8 @@ def test_backbone_train_resume_and_official_loader(tiny):
     assert (out / "val.csv").is_file() and (out / "curves.png").stat().st_size > 1000
     ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
     assert ckpt["it"] == 3 and "optimizer" in ckpt and ckpt["train_state"]["step"] == 3
+    best = torch.load(out / "best.pt", map_location="cpu", weights_only=False)["train_state"]
+    assert best["last_val_step"] == best["best_step"] and best["last_val"]["iou_best"] == best["best_iou"]
     golden = Path(__file__).resolve().parents[2] / "shared" / "golden" / "backbone_random.pt"
     if golden.is_file():   # same key set as the official layout
         assert set(ckpt["model"]) == set(torch.load(golden, map_location="cpu", weights_only=False)["model"])

@@ -179,11 +179,11 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         if vlog is None:
             vlog = common.CsvLog(out / "val.csv", ["step", "crops_seen", "wall_s"] + list(res))
         vlog.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], **res)
+        state["last_val"], state["last_val_step"] = res, state["step"]   # before best.pt: its own validation
         if res["iou_best"] > state["best_iou"]:
             state["best_iou"], state["tau_occ"] = res["iou_best"], res["tau_occ"]
             state["best_step"] = state["step"]
             save(out / "best.pt", model, optimizer, common.with_rng(state, rng))
-        state["last_val"], state["last_val_step"] = res, state["step"]
         common.plot_curves(out / "train.csv", out / "val.csv", out / "curves.png", "loss",
                            ["iou_best", "iou@0.5", "miou@0.5", "val_bce"], "backbone (stage 1)")
         return res

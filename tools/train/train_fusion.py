@@ -179,10 +179,10 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         if vlog is None:
             vlog = common.CsvLog(out / "val.csv", ["step", "crops_seen", "wall_s"] + list(res))
         vlog.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], **res)
+        state["last_val"], state["last_val_step"] = res, state["step"]   # before best.pt: its own validation
         if res["l_rec"] < state["best_l_rec"]:
             state["best_l_rec"], state["best_step"] = res["l_rec"], state["step"]
             save(out / "best.pt", fusion, optimizer, common.with_rng(state, rng))
-        state["last_val"], state["last_val_step"] = res, state["step"]
         common.plot_curves(out / "train.csv", out / "val.csv", out / "curves.png", "loss",
                            ["l_rec", "l_rec_mean", "l_fea", "l_fea_mean"], "fusion (stage 2)")
         return res
