@@ -10,6 +10,7 @@ import os
 import socket
 import struct
 import tempfile
+import zlib
 
 import numpy as np
 import pytest
@@ -39,14 +40,21 @@ header_fields = st.tuples(
 
 
 @settings(FUZZ, max_examples=EXAMPLES["header"])
-@given(fields=header_fields, small_side=st.booleans(), tail=st.binary(max_size=8))
-def test_header_parser(fields, small_side, tail):
+@example(fields=(rs.MAGIC, 2, 64, 8, 6, 1, 7, 123, 0.001, 525.0, 525.0, 3.5, 2.5, 96), small_side=False, tail=b"",
+         crc=True, payload_crc=0xDEADBEEF)   # a valid version-2 header is accepted with its payload CRC
+@given(fields=header_fields, small_side=st.booleans(), tail=st.binary(max_size=8), crc=st.booleans(),
+       payload_crc=st.integers(0, 2 ** 32 - 1))
+def test_header_parser(fields, small_side, tail, crc, payload_crc):
     f = list(fields)
     if small_side:  # make the size plausible often enough to reach the later checks
         f[3], f[4] = f[3] % 9000, f[4] % 9000
         if f[13] % 2:
             f[13] = f[3] * f[4] * 2
-    buf = rs.HEADER.pack(*f) + tail
+    head = bytearray(rs.HEADER.pack(*f))
+    if crc:  # a valid header CRC-32 (version 2), so the field checks behind it are fuzzed too
+        struct.pack_into("<I", head, rs.CRC_OFFSET, payload_crc)
+        struct.pack_into("<I", head, rs.CRC_OFFSET + 4, zlib.crc32(head[:rs.CRC_OFFSET + 4]))
+    buf = bytes(head) + tail
     try:
         h = rs.parse_header(buf)
     except rs.HeaderError:
@@ -55,6 +63,7 @@ def test_header_parser(fields, small_side, tail):
     assert h["payload_bytes"] == h["width"] * h["height"] * 2 and h["depth_scale_m"] > 0
     k = h["intrinsics"]
     assert k is None or (k.fx > 0 and k.fy > 0 and np.all(np.isfinite([k.fx, k.fy, k.cx, k.cy])))
+    assert h["payload_crc32"] == (payload_crc if crc and f[1] >= 2 else None)
 
 
 @settings(FUZZ, max_examples=50)
