@@ -163,3 +163,21 @@ def test_fusion_identity_init_and_training(tiny):
     assert isinstance(fusion, nets.FusionNet)
     s2 = tf.train(copy.deepcopy(cfg), resume=True, max_steps=3, progress=False)
     assert s2["step"] == 3
+
+
+def test_error_breakdown_agrees_with_validation(tiny):
+    from tools.train.error_breakdown import error_breakdown
+
+    root, cfgs = tiny
+    data = get_data_config(cfgs["backbone"])
+    valset = CropSet(data.split_dir("val"), data.crops)
+    model = tb.get_backbone(3)
+    rt = common.Runtime(torch.device("cpu"), amp_dtype=None)
+    n = min(4, len(valset))
+    res = error_breakdown(model, valset, tau=0.5, n_crops=n, batch_size=3)
+    ref = tb.validate(model, valset, rt, [0.5], batch_size=2, max_crops=n)
+    assert res["iou"] == pytest.approx(ref["iou@0.5"], abs=1e-6)
+    assert sum(r["queries"] for r in res["buckets"]) == n * valset.cfg.n_uniform
+    for key in ("miss_share", "false_alarm_share"):
+        total = sum(r[key] for r in res["buckets"])
+        assert total == pytest.approx(1.0) or total == 0.0
