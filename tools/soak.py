@@ -152,6 +152,8 @@ def run(args) -> dict:
     bounds = {}
     if args.max_voxels:
         bounds["max_voxels"] = args.max_voxels
+    if args.decode_max_voxels_per_frame:
+        bounds["decode_max_voxels_per_frame"] = args.decode_max_voxels_per_frame
     if args.map_radius_m:
         bounds["map_radius_m"] = args.map_radius_m
     cfg = EdgeConfig(map_frame="enu", model_dir=args.models, inference_threads=args.threads, **bounds)
@@ -209,6 +211,8 @@ def main(argv=None) -> int:
     p.add_argument("--models", default=None, help="model folder (default: the bundled models/default)")
     p.add_argument("--max-voxels", type=int, default=0, help="EdgeConfig.max_voxels (0: unbounded)")
     p.add_argument("--map-radius-m", type=float, default=0.0, help="EdgeConfig.map_radius_m (0: unbounded)")
+    p.add_argument("--decode-max-voxels-per-frame", type=int, default=0,
+                   help="EdgeConfig.decode_max_voxels_per_frame (0: every dirty voxel each frame)")
     p.add_argument("--scale", type=int, default=4, help="render at 640/scale x 480/scale")
     p.add_argument("--lap-s", type=float, default=20.0, help="flight duration per lap (s)")
     p.add_argument("--rate-hz", type=float, default=10.0, help="camera rate of the flight")
