@@ -23,6 +23,18 @@ def edge():
     return e
 
 
+def _read_frames(src, n: int, timeout_s: float) -> list:
+    """Up to n frames read from an open source within timeout_s (0.1 s per read)."""
+    import time
+
+    got, end = [], time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < end:
+        f = src.read(0.1)
+        if f is not None:
+            got.append(f)
+    return got
+
+
 def _snapshot(e):
     s = e.stats()
     pts = np.random.default_rng(3).uniform(-1, 4, (3000, 3))
@@ -120,11 +132,7 @@ def test_reader_survives_stalls_garbage_truncation_and_vanishing(tmp_path):
 
     th = threading.Thread(target=writer, daemon=True)
     th.start()
-    got, end = [], time.monotonic() + 20
-    while len(got) < 5 and time.monotonic() < end:
-        f = src.read(0.1)
-        if f is not None:
-            got.append(f)
+    got = _read_frames(src, 5, timeout_s=20)
     th.join(10)
     src.close()
     assert [f.sequence for f in got] == [0, 1, 2, 4, 5]  # 3 was torn by the dead writer: never returned
@@ -168,11 +176,7 @@ def test_checksums_drop_corrupt_frames_and_lose_nothing_else(tmp_path):
     src.open()
     th = threading.Thread(target=writer, daemon=True)
     th.start()
-    got, end = [], time.monotonic() + 1.2
-    while len(got) < 5 and time.monotonic() < end:
-        f = src.read(0.1)
-        if f is not None:
-            got.append(f)
+    got = _read_frames(src, 5, timeout_s=1.2)
     th.join(10)
     src.close()
     assert [f.sequence for f in got] == [0, 3, 4, 5, 7]
