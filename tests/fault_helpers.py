@@ -183,3 +183,13 @@ def sleep_until(t):
     w = t - time.monotonic()
     if w > 0:
         time.sleep(w)
+
+
+def read_frames(src, n: int, timeout_s: float = 10.0) -> list:
+    """Up to n frames read from an open depth source within timeout_s (0.1 s per read)."""
+    got, end = [], time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < end:
+        f = src.read(0.1)
+        if f is not None:
+            got.append(f)
+    return got

@@ -15,6 +15,8 @@ from nbx_edge.depth import rawstream as rs
 from nbx_edge.depth.folder import FolderSource
 from nbx_edge.intrinsics import Intrinsics
 
+from fault_helpers import read_frames
+
 INTR = Intrinsics(8, 6, 5.0, 5.0, 3.5, 2.5)
 
 
@@ -51,15 +53,6 @@ def test_header_roundtrip_and_errors():
         rs.pack_frame(np.zeros(5, np.uint16))
 
 
-def _read_n(src, n, timeout_s=10.0):
-    out, end = [], time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < end:
-        f = src.read(0.1)
-        if f is not None:
-            out.append(f)
-    return out
-
-
 def test_fifo_stream_resync_and_writer_return(tmp_path):
     fifo = tmp_path / "depth.fifo"
     os.mkfifo(fifo)
@@ -80,7 +73,7 @@ def test_fifo_stream_resync_and_writer_return(tmp_path):
 
     t = threading.Thread(target=writer, args=([1, 2, 3], True))
     t.start()
-    got = _read_n(src, 3)
+    got = read_frames(src, 3)
     t.join()
     assert [f.sequence for f in got] == [1, 2, 3]
     np.testing.assert_array_equal(got[1].depth, frame(2))
@@ -88,10 +81,10 @@ def test_fifo_stream_resync_and_writer_return(tmp_path):
     assert src.source.skipped_bytes > 0 and src.source.bad_frames >= 3
     # The writer is gone: the source notices once, reopens after a backoff and waits for a new
     # writer without spinning on end-of-file (a fresh FIFO with no writer is not "readable").
-    assert _read_n(src, 1, 0.5) == [] and src.losses == 1 and src.state == "open"
+    assert read_frames(src, 1, 0.5) == [] and src.losses == 1 and src.state == "open"
     t = threading.Thread(target=writer, args=([4, 5],))
     t.start()
-    got = _read_n(src, 2)
+    got = read_frames(src, 2)
     t.join()
     assert [f.sequence for f in got] == [4, 5] and src.reopens == 1
     src.close()
@@ -188,7 +181,7 @@ def test_fifo_once_ends_with_its_writer(tmp_path):
 
     t = threading.Thread(target=writer)
     t.start()
-    assert [f.sequence for f in _read_n(src, 1)] == [1]
+    assert [f.sequence for f in read_frames(src, 1)] == [1]
     t.join()
     with pytest.raises(EndOfStream):
         for _ in range(50):

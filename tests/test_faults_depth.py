@@ -10,7 +10,7 @@ import pytest
 from nbx_edge.depth.rawstream import pack_frame
 from nbx_edge.frames import R_BODY_CAM_FORWARD, make_transform
 
-from fault_helpers import SMALL, make_edge, run_with_injector, sleep_until, small_depth
+from fault_helpers import SMALL, make_edge, read_frames, run_with_injector, sleep_until, small_depth
 
 T_CAM = make_transform(R_BODY_CAM_FORWARD, [0.5, 0.5, -1.5])
 
@@ -21,18 +21,6 @@ def edge():
     e.integrate(small_depth(0, 1000, patch=True), T_CAM, SMALL)
     e.flush()
     return e
-
-
-def _read_frames(src, n: int, timeout_s: float) -> list:
-    """Up to n frames read from an open source within timeout_s (0.1 s per read)."""
-    import time
-
-    got, end = [], time.monotonic() + timeout_s
-    while len(got) < n and time.monotonic() < end:
-        f = src.read(0.1)
-        if f is not None:
-            got.append(f)
-    return got
 
 
 def _snapshot(e):
@@ -132,7 +120,7 @@ def test_reader_survives_stalls_garbage_truncation_and_vanishing(tmp_path):
 
     th = threading.Thread(target=writer, daemon=True)
     th.start()
-    got = _read_frames(src, 5, timeout_s=20)
+    got = read_frames(src, 5, timeout_s=20)
     th.join(10)
     src.close()
     assert [f.sequence for f in got] == [0, 1, 2, 4, 5]  # 3 was torn by the dead writer: never returned
@@ -176,7 +164,7 @@ def test_checksums_drop_corrupt_frames_and_lose_nothing_else(tmp_path):
     src.open()
     th = threading.Thread(target=writer, daemon=True)
     th.start()
-    got = _read_frames(src, 5, timeout_s=1.2)
+    got = read_frames(src, 5, timeout_s=1.2)
     th.join(10)
     src.close()
     assert [f.sequence for f in got] == [0, 3, 4, 5, 7]
