@@ -223,8 +223,8 @@ def pool_concat(net: np.ndarray, plan: PoolingPlan, first: bool) -> np.ndarray:
 
 
 @njit(cache=True)
-def _mean_grid(feat, seg_start, grid_cell, grid_seg, grid):
-    """grid [B,C,24^3] (zeros) <- per-segment mean of feat [R,C] (float32 sums in row order)."""
+def _segment_means(feat, seg_start):
+    """[S, C] per-segment mean of feat [R, C] (float32 sums in row order)."""
     c = feat.shape[1]
     n_seg = seg_start.shape[0] - 1
     mean = np.zeros((n_seg, c), np.float32)
@@ -236,6 +236,14 @@ def _mean_grid(feat, seg_start, grid_cell, grid_seg, grid):
         cnt = np.float32(b - a)
         for ch in range(c):
             mean[s, ch] = mean[s, ch] / cnt
+    return mean
+
+
+@njit(cache=True)
+def _mean_grid(feat, seg_start, grid_cell, grid_seg, grid):
+    """grid [B,C,24^3] (zeros) <- per-segment mean of feat [R,C]."""
+    c = feat.shape[1]
+    mean = _segment_means(feat, seg_start)
     for k in range(grid_cell.shape[0]):
         b, cell = grid_cell[k] // N_CELLS, grid_cell[k] % N_CELLS
         g = grid_seg[k]
@@ -250,3 +258,10 @@ def mean_grid(feat: np.ndarray, plan: PoolingPlan) -> np.ndarray:
     grid = np.zeros((plan.n_crops, feat.shape[1], N_CELLS), np.float32)
     _mean_grid(np.ascontiguousarray(feat, np.float32), plan.seg_start, plan.grid_cell, plan.grid_seg, grid)
     return grid.reshape(plan.n_crops, feat.shape[1], GRID, GRID, GRID)
+
+
+def mean_cells(feat: np.ndarray, plan: PoolingPlan) -> tuple[np.ndarray, np.ndarray]:
+    """The scatter-mean of `mean_grid` on the occupied cells only: (keys [K] b * 24^3 + cell,
+    values [K, C]), the same float32 values."""
+    mean = _segment_means(np.ascontiguousarray(feat, np.float32), plan.seg_start)
+    return plan.grid_cell, mean[plan.grid_seg]

@@ -5,14 +5,17 @@ input volume [crop_lo, crop_hi] (1.2 m for the paper's CPU configuration); laten
 [B,128,6,6,6] and feature volumes [B,32,24,24,24], both [C, z, y, x].
 
 The model folder is what `tools/export/to_onnx.py` writes: the encoder's PointNet split at its
-poolings (`encoder_block0..4`), `encoder` (feature grid -> latent), `fusion`, `decoder` (latent ->
-feature volume), `decoder_pos` (query coordinates -> the decoder's first-layer position term, one
-[32] vector per axis) and `decoder_mlp` (position term + sampled feature -> logit) graphs in fp32
-and static INT8 (QDQ; the manifest's `graphs` maps each graph to its file per precision), and
-`manifest.json` with their sha256 and the configuration the nets assume. numba does the encoder's
-binning, per-cell pooling and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping
-crops) and the decoder's trilinear feature sampling (align_corners, border, continuous index
-pn * 23), shared by `decode_grid` and `decode_points`; onnxruntime runs the nets.
+poolings (`encoder_block0..4`), the GEMMs of the U-Net's two 24^3 convolutions (`encoder_conv24_1/2`,
+on the occupied cells only: nbx_edge.sparse_stage), `encoder` (pooled [B,32,12,12,12] -> latent:
+the 12^3 and 6^3 stages), `fusion`, `decoder` (latent -> feature volume), `decoder_pos` (query
+coordinates -> the decoder's first-layer position term, one [32] vector per axis) and
+`decoder_mlp` (position term + sampled feature -> logit) graphs in fp32 and static INT8 (QDQ; the
+manifest's `graphs` maps each graph to its file per precision), and `manifest.json` with their
+sha256 and the configuration the nets assume. numba does the encoder's binning, per-cell pooling
+and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping crops), the rest of the
+sparse 24^3 stage (rulebook, GroupNorm statistics, tap sums, maxpool) and the decoder's trilinear
+feature sampling (align_corners, border, continuous index pn * 23), shared by `decode_grid` and
+`decode_points`; onnxruntime runs the nets.
 
 The position term is separable: the positional encoding is per axis and fc_p is linear, so
 fc_p(PE(p)) - bias = T_x(p_x) + T_y(p_y) + T_z(p_z). `decode_points` evaluates the three terms per
@@ -32,11 +35,13 @@ import numpy as np
 from numba import njit
 
 from nbx_edge import cell_pooling as cp
+from nbx_edge import sparse_stage as ss
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 POINTNET_GRAPHS = ("encoder_block0", "encoder_block1", "encoder_block2", "encoder_block3", "encoder_block4")
-GRAPHS = POINTNET_GRAPHS + ("encoder", "fusion", "decoder", "decoder_pos", "decoder_mlp")
+CONV24_GRAPHS = ("encoder_conv24_1", "encoder_conv24_2")
+GRAPHS = POINTNET_GRAPHS + CONV24_GRAPHS + ("encoder", "fusion", "decoder", "decoder_pos", "decoder_mlp")
 PRECISIONS = ("int8", "fp32")
 _MLP_CHUNK = 2048        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident
 
@@ -266,7 +271,22 @@ class Nets:
         share_cells: run the PointNet once for the cells that overlapping crops share (same result;
         False runs every (point, crop) pair, as the reference)."""
         pts, ci, lo, hi = self._encoder_inputs(points, crop_index, crop_lo, crop_hi)
-        return self._s["encoder"].run(None, {"grid": self._feature_grid(pts, ci, lo, hi, share_cells)})[0]
+        keys, x = self._occupied_cells(pts, ci, lo, hi, share_cells)
+        return self._s["encoder"].run(None, {"pooled": self._pooled(keys, x, lo.shape[0])})[0]
+
+    def encode_grid(self, grid) -> np.ndarray:
+        """Feature grids [B,32,24,24,24] ([C,z,y,x], e.g. `feature_grid`) -> latents [B,128,6,6,6]."""
+        return self._s["encoder"].run(None, {"pooled": self.pooled_grid(grid)})[0]
+
+    def pooled_grid(self, grid) -> np.ndarray:
+        """Feature grids [B,32,24,24,24] -> the U-Net's 24^3 stage and maxpool [B,32,12,12,12] (the
+        `encoder` graph's input; the INT8 calibration feeds it)."""
+        g = _f32("grid", grid, (self.feature_channels, self.grid, self.grid, self.grid), 5)
+        return self._pooled(*ss.active_cells(g), g.shape[0])
+
+    def _pooled(self, keys, x, n_crops: int) -> np.ndarray:
+        gemm = [lambda t, s=self._s[g]: s.run(None, {"table": t})[0] for g in CONV24_GRAPHS]
+        return ss.pooled_stage(keys, x, n_crops, *gemm)
 
     @staticmethod
     def _encoder_inputs(points, crop_index, crop_lo, crop_hi):
@@ -291,13 +311,27 @@ class Nets:
                              f"{pts[i].tolist()} not in crop {ci[i]} [{lo[ci[i]].tolist()}, {hi[ci[i]].tolist()}]")
         return pts, ci, lo, hi
 
-    def _feature_grid(self, pts, ci, lo, hi, share_cells: bool) -> np.ndarray:
+    def _point_features(self, pts, ci, lo, hi, share_cells: bool):
+        """(PoolingPlan, PointNet features [R,32] of its rows, None without points)."""
         plan = cp.pooling_plan(pts, ci, lo, hi, share=share_cells)
         if plan.row_point.shape[0] == 0:
-            return np.zeros((lo.shape[0], self.feature_channels, self.grid, self.grid, self.grid), np.float32)
+            return plan, None
         net = self._s[POINTNET_GRAPHS[0]].run(None, {"points": plan.points})[0]
         for i, g in enumerate(POINTNET_GRAPHS[1:]):
             net = self._s[g].run(None, {"x": cp.pool_concat(net, plan, first=i == 0)})[0]
+        return plan, net
+
+    def _occupied_cells(self, pts, ci, lo, hi, share_cells: bool):
+        """(keys [K] b * 24^3 + cell, scatter-mean features [K,32]) of the occupied grid cells."""
+        plan, net = self._point_features(pts, ci, lo, hi, share_cells)
+        if net is None:
+            return np.zeros(0, np.int64), np.zeros((0, self.feature_channels), np.float32)
+        return cp.mean_cells(net, plan)
+
+    def _feature_grid(self, pts, ci, lo, hi, share_cells: bool) -> np.ndarray:
+        plan, net = self._point_features(pts, ci, lo, hi, share_cells)
+        if net is None:
+            return np.zeros((lo.shape[0], self.feature_channels, self.grid, self.grid, self.grid), np.float32)
         return cp.mean_grid(net, plan)
 
     def feature_grid(self, points, crop_index, crop_lo, crop_hi, share_cells: bool = True) -> np.ndarray:

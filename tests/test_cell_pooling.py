@@ -127,5 +127,5 @@ def test_shared_encode_equals_unshared_on_real_frames(golden_fp32, golden):
 def test_encode_without_points_is_the_empty_grid(golden_fp32):
     lo = np.zeros((2, 3), np.float32)
     lat = golden_fp32.encode(np.zeros((0, 3), np.float32), np.zeros(0, np.int64), lo, lo + 1.2)
-    empty = golden_fp32._s["encoder"].run(None, {"grid": np.zeros((2, 32, 24, 24, 24), np.float32)})[0]
+    empty = golden_fp32.encode_grid(np.zeros((2, 32, 24, 24, 24), np.float32))
     np.testing.assert_array_equal(lat, empty)

@@ -195,7 +195,7 @@ def test_pool_before_dequantize_keeps_values(random_models_dir):
     np.testing.assert_array_equal(run(model), before)
     enc = onnx.load(str(random_models_dir / "encoder.int8.onnx")).graph
     producer = {o: n.op_type for n in enc.node for o in n.output}
-    assert [producer[n.input[0]] for n in enc.node if n.op_type == "MaxPool"] == ["QuantizeLinear"] * 2
+    assert [producer[n.input[0]] for n in enc.node if n.op_type == "MaxPool"] == ["QuantizeLinear"]   # 12^3 -> 6^3
 
 
 def test_incomplete_graph_set_is_refused_by_name(random_models_dir, tmp_path):
@@ -285,3 +285,17 @@ def test_folder_without_decoder_pos_is_refused(random_models_dir, tmp_path):
     (d / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(rt.ModelError, match=r"missing \['decoder_pos'\].*re-export"):
         rt.Nets.load(d, "fp32")
+
+
+def test_folder_without_sparse_stage_graphs_is_refused(random_models_dir, tmp_path):
+    """A folder exported before the sparse 24^3 stage (dense `encoder` on the 24^3 grid)."""
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    m = json.loads((d / "manifest.json").read_text())
+    for p in m["graphs"]:
+        for g in rt.CONV24_GRAPHS:
+            del m["graphs"][p][g]
+    (d / "manifest.json").write_text(json.dumps(m))
+    for p in ("int8", "fp32"):
+        with pytest.raises(rt.ModelError, match=r"missing \['encoder_conv24_1', 'encoder_conv24_2'\].*re-export"):
+            rt.Nets.load(d, p)

@@ -5,12 +5,16 @@
 | encoder_block0.onnx | points [P,3] f32 world | net [P,32] (fc_pos on the pos-enc, ResNet block 0) |
 | encoder_block{1..3}.onnx | x [R,64] = [net, max of net over the row's cell] | net [R,32] |
 | encoder_block4.onnx | x [R,64] | features [R,32] (block 4, fc_c) |
-| encoder.onnx | grid [B,32,24,24,24] (scatter-mean of the features, [C,z,y,x]) | latents [B,128,6,6,6] |
+| encoder_conv24_{1,2}.onnx | table [T,33] (GroupNorm-normalised rows [z, 1] of the 24^3 stage, nbx_edge.sparse_stage) | taps [T,27*32] (each row times each tap's weight, gamma/beta folded in) |
+| encoder.onnx | pooled [B,32,12,12,12] (the 24^3 stage + maxpool, [C,z,y,x]) | latents [B,128,6,6,6] (12^3 and 6^3 stages) |
 | fusion.onnx | latent_mean [B,128,6,6,6] | latents [B,128,6,6,6] |
 | decoder.onnx | latents [B,128,6,6,6] | volume [B,24,24,24,32] (channel-last: [z,y,x,C]) |
 | decoder_pos.onnx | points [K,3] f32 world | axis_terms [K,3,32]: fc_p's sin/cos columns of axis a on PE(p_a) |
 | decoder_mlp.onnx | position [K,32] (sum of the 3 axis terms), features [K,32] (trilinear samples of the volume) | logits [K] |
 
+The encoder's U-Net runs its 24^3 stage (GN -> conv -> ReLU twice, maxpool) on the occupied cells
+and their dilations only (nbx_edge.sparse_stage: numba rulebook, statistics, tap sums; the GEMMs
+here), exactly, and the 12^3 and 6^3 stages densely.
 The encoder's PointNet is split at its per-cell poolings: the runtime (nbx_edge.cell_pooling) does
 the binning, the max pooling between the blocks and the scatter-mean into the grid with numba, on
 rows ordered by cell, sharing the cells that overlapping crops have in common (no scatter ops: ORT's
@@ -34,7 +38,7 @@ import copy
 import torch
 from torch import nn
 
-from nbx_edge.nets import POINTNET_GRAPHS
+from nbx_edge.nets import CONV24_GRAPHS, POINTNET_GRAPHS
 from tools.export import nets_torch as nt
 
 
@@ -139,16 +143,38 @@ class PointNetBlockGraph(nn.Module):
         return net if self.fc_c is None else self.fc_c(net)
 
 
-class EncoderGridGraph(nn.Module):
-    """Scatter-mean feature grids [B,32,24,24,24] ([C,z,y,x]) -> latents [B,128,6,6,6] (U-Net
-    encoder path)."""
+class SparseConv24Graph(nn.Module):
+    """The GEMM of one GroupNorm -> Conv3d 3^3 (pad 1, no bias) of the encoder's 24^3 stage, run on
+    the value table of nbx_edge.sparse_stage: table [T, 33] (rows [z, 1], z = GroupNorm's
+    (x - m) / s; the zero row for out of bounds) -> taps [T, 27*32] = table @ [W'_0 .. W'_26],
+    W'_k = [W_k diag(gamma) ; (W_k beta)^T] [33, 32] (gamma, beta folded in, float64 then float32;
+    tap k = 9 kz + 3 ky + kx). The runtime sums each output cell's 27 taps and applies the ReLU."""
+
+    def __init__(self, single_conv: nt.SingleConv):
+        super().__init__()
+        gn, w = single_conv.groupnorm, single_conv.conv.weight.detach().double()   # [Co, Ci, 3, 3, 3]
+        wg = w * gn.weight.detach().double().reshape(1, -1, 1, 1, 1)
+        wb = torch.einsum("oizyx,i->ozyx", w, gn.bias.detach().double())
+        w_ext = torch.cat([wg, wb[:, None]], 1)                                    # [Co, Ci + 1, 3, 3, 3]
+        self.weight = nn.Parameter(w_ext.permute(1, 2, 3, 4, 0).reshape(w.shape[1] + 1, -1).float().contiguous(),
+                                   requires_grad=False)
+
+    def forward(self, table):
+        return table @ self.weight
+
+
+class EncoderLowResGraph(nn.Module):
+    """Pooled 24^3-stage output [B,32,12,12,12] (nbx_edge.sparse_stage) -> latents [B,128,6,6,6]:
+    the U-Net encoder path's 12^3 stage, maxpool, 6^3 stage."""
 
     def __init__(self, encoder: nt.Encoder, exact_norm: bool = True):
         super().__init__()
-        self.unet3d = _exportable(encoder.unet3d, exact_norm)
+        unet = _exportable(encoder.unet3d, exact_norm)
+        self.stage12 = unet.encoders[1].basic_module
+        self.stage6 = unet.encoders[2].basic_module
 
-    def forward(self, grid):
-        return self.unet3d(grid)
+    def forward(self, pooled):
+        return self.stage6(torch.nn.functional.max_pool3d(self.stage12(pooled), 2))
 
 
 class ChannelLastGroupNorm(nn.Module):
@@ -294,6 +320,7 @@ def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, 
     n, b, k = 64, 2, 100
     lat = torch.randn(b, *nt.LATENT_SHAPE, generator=g)
     assert len(POINTNET_GRAPHS) == nt.N_BLOCKS
+    stage24 = encoder.unet3d.encoders[0].basic_module
     specs = {POINTNET_GRAPHS[0]: (PointNetInGraph(encoder), (torch.rand(n, 3, generator=g),), ["points"], ["net"],
                                   {"points": {0: "n"}, "net": {0: "n"}})}
     for i, name in enumerate(POINTNET_GRAPHS[1:], start=1):
@@ -302,9 +329,12 @@ def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, 
                        {"x": {0: "r"}, out: {0: "r"}})
     return {
         **specs,
-        "encoder": (EncoderGridGraph(encoder, exact_norm),
-                    (torch.randn(b, nt.C_DIM, nt.GRID, nt.GRID, nt.GRID, generator=g),),
-                    ["grid"], ["latents"], {"grid": {0: "b"}, "latents": {0: "b"}}),
+        **{name: (SparseConv24Graph(getattr(stage24, f"SingleConv{i}")), (torch.randn(k, nt.C_DIM + 1, generator=g),),
+                  ["table"], ["taps"], {"table": {0: "t"}, "taps": {0: "t"}})
+           for i, name in enumerate(CONV24_GRAPHS, start=1)},
+        "encoder": (EncoderLowResGraph(encoder, exact_norm),
+                    (torch.randn(b, nt.C_DIM, nt.GRID // 2, nt.GRID // 2, nt.GRID // 2, generator=g).relu(),),
+                    ["pooled"], ["latents"], {"pooled": {0: "b"}, "latents": {0: "b"}}),
         "fusion": (fusion, (lat,), ["latent_mean"], ["latents"], {"latent_mean": {0: "b"}, "latents": {0: "b"}}),
         "decoder": (DecoderVolumeGraph(decoder, exact_norm), (lat,), ["latents"], ["volume"],
                     {"latents": {0: "b"}, "volume": {0: "b"}}),

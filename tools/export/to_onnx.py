@@ -2,7 +2,7 @@
 
     python tools/export/to_onnx.py --backbone CKPT --fusion CKPT --out DIR [--calib FRAMES] [--tau-occ 0.05]
 
-Writes encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32) and `.int8.onnx` (QDQ, calibrated on real
+Writes the encoder_block0..4/encoder_conv24_1,2/encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32) and `.int8.onnx` (QDQ, calibrated on real
 crops built from depth frames), and `manifest.json` (see nbx_edge/nets.py for the graphs).
 """
 
@@ -33,8 +33,9 @@ CONFIG = {"voxel_size_m": 1.0, "input_size_m": 1.2, "grid": 24, "latent_shape": 
 # Quantized op types per graph: the convolutions (the cost). The PointNet and the decoder MLP stay fp32:
 # their 32-wide layers gained nothing measurable from INT8 here (QDQ overhead ~ the GEMM saving) and
 # lost accuracy. The decoder's ReLUs fold into its convs (uint8 output clamped at the zero point), so
-# that its sub-pixel interleave can move uint8 (_late_dequantize).
-QUANT_OPS = {**{g: [] for g in rt.POINTNET_GRAPHS},
+# that its sub-pixel interleave can move uint8 (_late_dequantize). The sparse 24^3 stage's GEMMs
+# (encoder_conv24_*) stay fp32: they are ~8x fewer MACs than the dense INT8 convs they replace.
+QUANT_OPS = {**{g: [] for g in rt.POINTNET_GRAPHS + rt.CONV24_GRAPHS},
              "encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv", "Relu"], "decoder_pos": [], "decoder_mlp": []}
 CALIB_PERCENTILE = 99.999
 
@@ -291,8 +292,7 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int 
             m = fc.crop_index == b
             pts, ci = fc.points[m], np.zeros(int(m.sum()), np.int64)
             lo, hi = fc.crop_lo[b:b + 1], fc.crop_hi[b:b + 1]
-            grid = nets.feature_grid(pts, ci, lo, hi)
-            feeds["encoder"].append({"grid": grid})
+            feeds["encoder"].append({"pooled": nets.pooled_grid(nets.feature_grid(pts, ci, lo, hi))})
             lat = nets.encode(pts, ci, lo, hi)
             feeds["fusion"].append({"latent_mean": lat})
             fused = nets.fuse(lat)
