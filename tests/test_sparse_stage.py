@@ -121,6 +121,16 @@ def test_ort_stage_matches_torch_on_random_grids(random_models_dir):
     assert _rel(nets.encode_grid(grid), lat) < 1e-5
 
 
+def test_encode_from_points_equals_encode_of_the_dense_grid(random_models_dir):
+    """Nets.encode (occupied cells straight from the pooling plan) == encode_grid(feature_grid)."""
+    nets = rt.Nets.load(random_models_dir, "fp32")
+    _, pts = next(calib.synthetic_frames(1, seed=11, n_points=6000))
+    fc = calib.crops_of_frame(pts, max_crops=5)
+    args = (fc.points, fc.crop_index, fc.crop_lo, fc.crop_hi)
+    lat = nets.encode(*args)
+    assert _rel(lat, nets.encode_grid(nets.feature_grid(*args))) < 1e-6
+
+
 @pytest.fixture(scope="module")
 def bundled():
     """(torch Encoder, fp32 Nets) of models/default (trained weights)."""
