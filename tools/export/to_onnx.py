@@ -2,8 +2,9 @@
 
     python tools/export/to_onnx.py --backbone CKPT --fusion CKPT --out DIR [--calib FRAMES] [--tau-occ 0.05]
 
-Writes the encoder_block0..4/encoder_conv24_1,2/encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32) and `.int8.onnx` (QDQ, calibrated on real
-crops built from depth frames), and `manifest.json` (see nbx_edge/nets.py for the graphs).
+Writes encoder_block0..4/encoder_conv24_1,2/encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32)
+and `.int8.onnx` (QDQ, calibrated on real crops built from depth frames), and `manifest.json` (see
+nbx_edge/nets.py for the graphs).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ CONFIG = {"voxel_size_m": 1.0, "input_size_m": 1.2, "grid": 24, "latent_shape": 
 # their 32-wide layers gained nothing measurable from INT8 here (QDQ overhead ~ the GEMM saving) and
 # lost accuracy. The decoder's ReLUs fold into its convs (uint8 output clamped at the zero point), so
 # that its sub-pixel interleave can move uint8 (_late_dequantize). The sparse 24^3 stage's GEMMs
-# (encoder_conv24_*) stay fp32: they are ~8x fewer MACs than the dense INT8 convs they replace.
+# (encoder_conv24_*) stay fp32: 14-29x fewer MACs than the dense 24^3 convs on Redwood crops.
 QUANT_OPS = {**{g: [] for g in rt.POINTNET_GRAPHS + rt.CONV24_GRAPHS},
              "encoder": ["Conv"], "fusion": ["Conv"], "decoder": ["Conv", "Relu"], "decoder_pos": [], "decoder_mlp": []}
 CALIB_PERCENTILE = 99.999
