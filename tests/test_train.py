@@ -48,7 +48,7 @@ def tiny(tmp_path_factory):
 
 
 def test_shipped_configs_parse():
-    for stage in ("backbone", "fusion"):
+    for stage in ("backbone", "backbone_dilated", "fusion"):
         cfg = common.load_config(CONFIGS / f"{stage}.yaml")
         data = get_data_config(cfg)
         assert data.crops.n_queries == 2048 and data.splits
@@ -181,3 +181,25 @@ def test_error_breakdown_agrees_with_validation(tiny):
     for key in ("miss_share", "false_alarm_share"):
         total = sum(r[key] for r in res["buckets"])
         assert total == pytest.approx(1.0) or total == 0.0
+
+
+def test_dilated_labels_grow_the_solids_and_are_not_mixed(tiny, tmp_path):
+    root, cfgs = tiny
+    cfg = copy.deepcopy(cfgs["backbone"])
+    cfg["data"]["root"] = str(tmp_path / "data")
+    cfg["data"]["crops"]["label_dilate_m"] = 0.03
+    dil = get_data_config(cfg)
+    make_shard(dil, "train", 0)
+    solid = get_data_config(cfgs["backbone"])
+    a = CropSet(solid.split_dir("train"), solid.crops)
+    b = CropSet(dil.split_dir("train"), dil.crops)
+    n = sum(1 for i in range(len(a)) if a.index[i][0] == 0)          # shard 0's crops
+    assert n == len(b) > 0
+    for i in range(n):                                                # same scene, crops and queries
+        ca, cb = a.crop(i), b.crop(i)
+        assert np.array_equal(ca["queries"], cb["queries"]) and np.array_equal(ca["points"], cb["points"])
+        assert np.all(cb["occ"][ca["occ"]])                           # every solid query stays occupied
+    grown = sum(int((b.crop(i)["occ"] & ~a.crop(i)["occ"]).sum()) for i in range(n))
+    assert grown > 0                                                  # and the 3 cm band adds some
+    with pytest.raises(ValueError, match="label_dilate_m=0.03"):
+        CropSet(dil.split_dir("train"), solid.crops)

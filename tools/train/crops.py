@@ -33,6 +33,11 @@ class CropConfig:
     n_uniform: int = 1024
     n_surface: int = 1024
     surface_sigmas_m: tuple[float, ...] = (0.01, 0.04)
+    # Occupancy label of a query: inside the solids grown by this margin (signed distance < margin).
+    # 0: the exact point-in-solid test. > 0: every observed surface gets an occupied band of this
+    # depth on its free side too, so the label near a one-sided scan no longer depends on which
+    # side of the surface the solid is (see models/README.md, "label_dilate_m").
+    label_dilate_m: float = 0.0
 
     @property
     def n_queries(self) -> int:

@@ -44,6 +44,10 @@ class CropSet:
                 arrays = {k: z[k] for k in z.files}
             if len(arrays.get("voxel", ())) == 0:
                 continue
+            dilate = float(arrays.get("label_dilate_m", 0.0))
+            if abs(dilate - self.cfg.label_dilate_m) > 1e-6:
+                raise ValueError(f"{p}: labels made with label_dilate_m={dilate:g}, the config asks for "
+                                 f"{self.cfg.label_dilate_m:g}: use a data root made with this config")
             self.shards[p.name] = arrays
         names = sorted(self.shards)
         if self.max_crops is not None:

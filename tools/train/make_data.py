@@ -123,7 +123,10 @@ class _FlightScans:
             self._cache[frame] = transform_points(T, pts)
         return self._cache[frame]
 
-    def occupied(self, points_world: np.ndarray) -> np.ndarray:
+    def occupied(self, points_world: np.ndarray, dilate_m: float = 0.0) -> np.ndarray:
+        """[N] bool: inside a solid (dilate_m == 0, the exact test) or within dilate_m of one."""
+        if dilate_m > 0:
+            return np.asarray(self.scene.sdf(points_world) < dilate_m, dtype=bool)
         return np.asarray(self.scene.occupied(points_world), dtype=bool)
 
 
@@ -137,9 +140,9 @@ def _window_frames(n_frames: int, n_scans: int, split: SplitConfig, rng: np.rand
     return [min(start + k * stride, n_frames - 1) for k in range(n_scans)]
 
 
-def _labels(scans: _FlightScans, queries_net: np.ndarray, T_net_world: np.ndarray) -> np.ndarray:
+def _labels(scans: _FlightScans, queries_net: np.ndarray, T_net_world: np.ndarray, cfg: C.CropConfig) -> np.ndarray:
     q = transform_points(invert_transform(T_net_world), queries_net.reshape(-1, 3).astype(np.float64))
-    return scans.occupied(q).reshape(queries_net.shape[:-1])
+    return scans.occupied(q, cfg.label_dilate_m).reshape(queries_net.shape[:-1])
 
 
 def backbone_crops(scans: _FlightScans, split: SplitConfig, cfg: C.CropConfig, rng: np.random.Generator) -> dict:
@@ -171,7 +174,7 @@ def backbone_crops(scans: _FlightScans, split: SplitConfig, cfg: C.CropConfig, r
             out["n_points"].append(len(crop_pts))
             out["voxel"].append(key)
             out["queries"].append(q)
-            out["occ"].append(_labels(scans, q, T_net_world))
+            out["occ"].append(_labels(scans, q, T_net_world, cfg))
             out["n_scans"].append(n_scans)
             out["fraction"].append(fraction)
     return _pack(out)
@@ -205,7 +208,7 @@ def fusion_crops(scans: _FlightScans, split: SplitConfig, cfg: C.CropConfig, rng
             out["scan"].append(np.concatenate([np.full(len(p), s, np.int8) for s, p in scan_pts]))
             out["voxel"].append(key)
             out["queries"].append(q)
-            out["occ"].append(_labels(scans, q, T_net_world))
+            out["occ"].append(_labels(scans, q, T_net_world, cfg))
             out["n_scans"].append(len(scan_pts))
             out["fraction"].append(fraction)
     return _pack(out)
@@ -246,6 +249,7 @@ def make_shard(data: DataConfig, split_name: str, index: int) -> Path | None:
         arrays = {"voxel": np.zeros((0, 3), np.int32)}
     arrays["scene_seed"] = np.int64(scene_seed)
     arrays["n_uniform"] = np.int64(data.crops.n_uniform)
+    arrays["label_dilate_m"] = np.float32(data.crops.label_dilate_m)
     tmp = out_dir / f".tmp_{os.getpid()}_{index:05d}.npz"
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
