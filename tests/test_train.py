@@ -203,3 +203,24 @@ def test_dilated_labels_grow_the_solids_and_are_not_mixed(tiny, tmp_path):
     assert grown > 0                                                  # and the 3 cm band adds some
     with pytest.raises(ValueError, match="label_dilate_m=0.03"):
         CropSet(dil.split_dir("train"), solid.crops)
+
+
+def test_finetune_on_dilated_labels_resets_the_best_validation(tiny, tmp_path):
+    root, cfgs = tiny
+    solid = copy.deepcopy(cfgs["backbone"])
+    solid["out_dir"] = str(tmp_path / "solid")
+    s1 = tb.train(copy.deepcopy(solid), max_steps=2, progress=False)
+    assert s1["label_dilate_m"] == 0.0
+    dil = copy.deepcopy(solid)
+    dil["data"]["root"] = str(tmp_path / "data_dilated")
+    dil["data"]["crops"]["label_dilate_m"] = 0.03
+    dil["out_dir"] = str(tmp_path / "dilated")
+    data = get_data_config(dil)
+    for split in ("train", "val"):
+        make_shard(data, split, 0)
+    s2 = tb.train(copy.deepcopy(dil), resume=True, resume_from=str(tmp_path / "solid" / "last.pt"), max_steps=4,
+                  progress=False)
+    assert s2["step"] == 4 and s2["label_dilate_m"] == 0.03
+    assert s2["finetuned_from"] == {"checkpoint": str(tmp_path / "solid" / "last.pt"), "step": 2, "label_dilate_m": 0.0}
+    best = torch.load(tmp_path / "dilated" / "best.pt", map_location="cpu", weights_only=False)["train_state"]
+    assert best["best_step"] > 2   # chosen among the fine-tune's own validations only
