@@ -11,13 +11,14 @@ feature volume), `decoder_pos` (query coordinates -> the decoder's first-layer p
 and static INT8 (QDQ; the manifest's `graphs` maps each graph to its file per precision), and
 `manifest.json` with their sha256 and the configuration the nets assume. numba does the encoder's
 binning, per-cell pooling and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping
-crops) and the decoder's trilinear feature sampling (align_corners, border, continuous index
-pn * 23), shared by `decode_grid` and `decode_points`; onnxruntime runs the nets.
+crops) and, per chunk of queries, the decoder's trilinear feature sampling (align_corners, border,
+continuous index pn * 23) together with the position terms, in nogil kernels that the MLP workers
+run beside the MLP; onnxruntime runs the nets.
 
 The position term is separable: the positional encoding is per axis and fc_p is linear, so
 fc_p(PE(p)) - bias = T_x(p_x) + T_y(p_y) + T_z(p_z). `decode_points` evaluates the three terms per
-point; `decode_grid` evaluates them on the n values of each axis only and sums them by broadcasting
-(the same float additions, so both paths give identical logits at the same points).
+point; `decode_grid` evaluates them on the n values of each axis only and the kernel sums them per
+query (the same float additions, so both paths give identical logits at the same points).
 """
 
 from __future__ import annotations
@@ -93,53 +94,96 @@ def verify_files(model_dir: Path, manifest: dict, names) -> None:
                              f"(file changed after export; re-export or restore it)")
 
 
-@njit(cache=True)
-def _trilinear(volume_cl, pn, out):
-    """Sample channel-last volumes [B,D,H,W,C] at normalised coords pn [B,M,3] (x, y, z indexing W, H, D)
-    like grid_sample(align_corners=True, padding_mode='border') -> out [B,M,C]."""
-    nb, dd, hh, ww, nc = volume_cl.shape
-    m = pn.shape[1]
-    for b in range(nb):
-        for i in range(m):
-            # grid_sample: g = 2 pn - 1; source index ((g + 1) / 2) * (size - 1), clipped to the border
-            ix = ((np.float32(2.0) * pn[b, i, 0] - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(ww - 1)
-            iy = ((np.float32(2.0) * pn[b, i, 1] - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(hh - 1)
-            iz = ((np.float32(2.0) * pn[b, i, 2] - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(dd - 1)
-            ix = min(max(ix, np.float32(0.0)), np.float32(ww - 1))
-            iy = min(max(iy, np.float32(0.0)), np.float32(hh - 1))
-            iz = min(max(iz, np.float32(0.0)), np.float32(dd - 1))
-            x0 = int(np.floor(ix))
-            y0 = int(np.floor(iy))
-            z0 = int(np.floor(iz))
-            # weights and summation order as torch's 3-D grid sampler: (x, y, z) products, corners z-y-x
-            wx = (np.float32(x0 + 1) - ix, ix - np.float32(x0))
-            wy = (np.float32(y0 + 1) - iy, iy - np.float32(y0))
-            wz = (np.float32(z0 + 1) - iz, iz - np.float32(z0))
-            for c in range(nc):
-                out[b, i, c] = 0.0
-            for dz in range(2):
-                z = z0 + dz
-                if z >= dd:
+@njit(cache=True, nogil=True)
+def _sample_into(volume_cl, b, px, py, pz, feat, k):
+    """feat[k, :C] = volume_cl[b] ([D,H,W,C] channel-last) sampled at normalised (px, py, pz) (indexing
+    W, H, D) like grid_sample(align_corners=True, padding_mode='border'); a column C (if feat has one)
+    is set to 1 (the MLP graph's bias column)."""
+    _, dd, hh, ww, nc = volume_cl.shape
+    # grid_sample: g = 2 pn - 1; source index ((g + 1) / 2) * (size - 1), clipped to the border
+    ix = ((np.float32(2.0) * px - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(ww - 1)
+    iy = ((np.float32(2.0) * py - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(hh - 1)
+    iz = ((np.float32(2.0) * pz - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(dd - 1)
+    ix = min(max(ix, np.float32(0.0)), np.float32(ww - 1))
+    iy = min(max(iy, np.float32(0.0)), np.float32(hh - 1))
+    iz = min(max(iz, np.float32(0.0)), np.float32(dd - 1))
+    x0 = int(np.floor(ix))
+    y0 = int(np.floor(iy))
+    z0 = int(np.floor(iz))
+    # weights and summation order as torch's 3-D grid sampler: (x, y, z) products, corners z-y-x
+    wx = (np.float32(x0 + 1) - ix, ix - np.float32(x0))
+    wy = (np.float32(y0 + 1) - iy, iy - np.float32(y0))
+    wz = (np.float32(z0 + 1) - iz, iz - np.float32(z0))
+    for c in range(nc):
+        feat[k, c] = 0.0
+    for dz in range(2):
+        z = z0 + dz
+        if z >= dd:
+            continue
+        for dy in range(2):
+            y = y0 + dy
+            if y >= hh:
+                continue
+            for dx in range(2):
+                x = x0 + dx
+                if x >= ww:
                     continue
-                for dy in range(2):
-                    y = y0 + dy
-                    if y >= hh:
-                        continue
-                    for dx in range(2):
-                        x = x0 + dx
-                        if x >= ww:
-                            continue
-                        w = wx[dx] * wy[dy] * wz[dz]
-                        for c in range(nc):
-                            out[b, i, c] += w * volume_cl[b, z, y, x, c]
+                w = wx[dx] * wy[dy] * wz[dz]
+                for c in range(nc):
+                    feat[k, c] += w * volume_cl[b, z, y, x, c]
+    if feat.shape[1] > nc:
+        feat[k, nc] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def _sample_points(volume_cl, pn, out):
+    """Channel-last volumes [B,D,H,W,C] at normalised coords pn [B,M,3] -> out [B,M,C]."""
+    for b in range(pn.shape[0]):
+        for i in range(pn.shape[1]):
+            _sample_into(volume_cl, b, pn[b, i, 0], pn[b, i, 1], pn[b, i, 2], out[b], i)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _grid_chunk(volume_cl, axes, terms, lo, ext, start, stop, feat, pos):
+    """Grid queries start..stop-1 (of the [B, n^3] grids, [kx, ky, kz] order) -> features feat[:stop-start]
+    and position terms pos[:stop-start] = (T_x + T_y) + T_z from the axis terms [B n, 3, 32] of axes
+    [B,n,3]; lo, ext [B,3] the crops' corners and sizes."""
+    n = axes.shape[1]
+    n3 = n * n * n
+    for q in range(start, stop):
+        b = q // n3
+        r = q - b * n3
+        kx = r // (n * n)
+        ky = (r // n) % n
+        kz = r % n
+        k = q - start
+        _sample_into(volume_cl, b, (axes[b, kx, 0] - lo[b, 0]) / ext[b, 0], (axes[b, ky, 1] - lo[b, 1]) / ext[b, 1],
+                     (axes[b, kz, 2] - lo[b, 2]) / ext[b, 2], feat, k)
+        for c in range(pos.shape[1]):
+            pos[k, c] = (terms[b * n + kx, 0, c] + terms[b * n + ky, 1, c]) + terms[b * n + kz, 2, c]
+
+
+@njit(cache=True, nogil=True)
+def _points_chunk(volume_cl, queries, terms, lo, ext, start, stop, feat, pos):
+    """Point queries start..stop-1 of queries [B,M,3] (flattened) with their axis terms [B M, 3, 32] ->
+    feat[:stop-start], pos[:stop-start] (the same additions as `_grid_chunk`)."""
+    m = queries.shape[1]
+    for q in range(start, stop):
+        b = q // m
+        i = q - b * m
+        k = q - start
+        _sample_into(volume_cl, b, (queries[b, i, 0] - lo[b, 0]) / ext[b, 0], (queries[b, i, 1] - lo[b, 1]) / ext[b, 1],
+                     (queries[b, i, 2] - lo[b, 2]) / ext[b, 2], feat, k)
+        for c in range(pos.shape[1]):
+            pos[k, c] = (terms[q, 0, c] + terms[q, 1, c]) + terms[q, 2, c]
 
 
 def sample_volume(volume: np.ndarray, pn: np.ndarray) -> np.ndarray:
     """Trilinear features [B,M,C] of feature volumes [B,C,24,24,24] at normalised coords pn [B,M,3]."""
     volume_cl = np.ascontiguousarray(volume.transpose(0, 2, 3, 4, 1))
     out = np.empty((pn.shape[0], pn.shape[1], volume.shape[1]), np.float32)
-    return _trilinear(volume_cl, np.ascontiguousarray(pn, dtype=np.float32), out)
+    return _sample_points(volume_cl, np.ascontiguousarray(pn, dtype=np.float32), out)
 
 
 def grid_axes(query_lo: np.ndarray, size: float = 1.0, n: int = 25) -> np.ndarray:
@@ -198,6 +242,9 @@ class Nets:
         self.feature_channels = int(cfg["feature_channels"])
         self.query_grid_n = int(cfg["query_grid_n"])
         self.tau_occ = float(cfg["tau_occ"])
+        # decoder_mlp's features input: [K,32] or [K,33] with a constant-1 column (its biases as weight rows)
+        cols = {i.name: i.shape[-1] for i in self._mlp_s[0].get_inputs()}.get("features")
+        self._mlp_feature_cols = cols if isinstance(cols, int) else self.feature_channels
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
@@ -254,9 +301,10 @@ class Nets:
         pts = np.full((16, 3), self.input_size_m / 2, np.float32)
         lat = self.encode(pts, np.arange(16) % 2, lo, hi)
         self.decode_grid(self.fuse(lat), lo, hi, lo + 0.1, n=4)
-        zeros = np.zeros((8, self.feature_channels), np.float32)
+        pos = np.zeros((8, self.feature_channels), np.float32)
+        feat = np.ones((8, self._mlp_feature_cols), np.float32)
         for session in self._mlp_s[1:]:
-            session.run(None, {"position": zeros, "features": zeros})
+            session.run(None, {"position": pos, "features": feat})
 
     # ------------------------------------------------------------------ nets
 
@@ -325,53 +373,67 @@ class Nets:
         t = self._axis_terms(points)
         return (t[:, 0] + t[:, 1]) + t[:, 2]
 
-    def grid_position_terms(self, axes: np.ndarray) -> np.ndarray:
-        """[B,n,3] axis coordinates (`grid_axes`) -> [B,n,n,n,32] position terms of the grid ([kx,ky,kz]),
-        from 3 n axis terms instead of n^3 points (the same additions as `position_terms`)."""
-        b, n = axes.shape[:2]
-        t = self._axis_terms(np.ascontiguousarray(axes.reshape(b * n, 3))).reshape(b, n, 3, -1)
-        return (t[:, :, None, None, 0] + t[:, None, :, None, 1]) + t[:, None, None, :, 2]
-
-    def _mlp(self, pos: np.ndarray, features: np.ndarray) -> np.ndarray:
-        out = np.empty(pos.shape[0], np.float32)
-        chunks = [(s, min(s + _MLP_CHUNK, pos.shape[0])) for s in range(0, pos.shape[0], _MLP_CHUNK)]
-
-        def work(i):
-            session = self._mlp_s[i]
-            for s, e in chunks[i::len(self._mlp_s)]:
-                out[s:e] = session.run(None, {"position": pos[s:e], "features": features[s:e]})[0]
-
-        if self._pool is None or len(chunks) == 1:
-            for s, e in chunks:
-                out[s:e] = self._mlp_s[0].run(None, {"position": pos[s:e], "features": features[s:e]})[0]
-        else:
-            for f in [self._pool.submit(work, i) for i in range(len(self._mlp_s))]:
-                f.result()
-        return out
-
-    def _decode(self, latents, crop_lo, crop_hi, queries: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    def _crops(self, latents, crop_lo, crop_hi, b: int):
+        """Validated (latents [B,128,6,6,6], crop_lo, crop_hi [B,3]) for B = b query batches."""
         lo = _f32("crop_lo", crop_lo, (3,))
         hi = _f32("crop_hi", crop_hi, (3,))
-        b, m = queries.shape[:2]
         if lo.shape[0] != b or hi.shape[0] != b or np.shape(latents)[0] != b:
             raise ValueError(f"batch sizes differ: latents {np.shape(latents)[0]}, crop_lo {lo.shape[0]}, "
                              f"crop_hi {hi.shape[0]}, queries {b}")
-        volume = self.feature_volume(latents)
-        pn = (queries - lo[:, None, :]) / (hi - lo)[:, None, :]
-        feat = sample_volume(volume, pn)
-        return self._mlp(pos.reshape(b * m, -1), feat.reshape(b * m, -1)).reshape(b, m)
+        return _f32("latents", latents, self.latent_shape, 5), lo, hi
+
+    def _decode(self, z, lo, hi, n_queries: int, chunk_fn) -> np.ndarray:
+        """Logits [B * n_queries] of each crop's queries (inputs from `_crops`): the decoder volume, then
+        per chunk of _MLP_CHUNK queries chunk_fn(volume_cl, lo, ext, start, stop, feat, pos) (a nogil
+        numba kernel writing the chunk's sampled features and position terms) and decoder_mlp on them.
+        Each 1-thread MLP session has a worker over interleaved chunks, so that one chunk's sampling
+        overlaps another's MLP."""
+        volume_cl = self._s["decoder"].run(None, {"latents": z})[0]          # [B,24,24,24,32]
+        ext = hi - lo
+        total = lo.shape[0] * n_queries
+        out = np.empty(total, np.float32)
+        chunks = [(s, min(s + _MLP_CHUNK, total)) for s in range(0, total, _MLP_CHUNK)]
+        workers = min(len(self._mlp_s), len(chunks))
+
+        def work(i):
+            session = self._mlp_s[i]
+            feat = np.empty((_MLP_CHUNK, self._mlp_feature_cols), np.float32)
+            pos = np.empty((_MLP_CHUNK, self.feature_channels), np.float32)
+            for s, e in chunks[i::workers]:
+                chunk_fn(volume_cl, lo, ext, s, e, feat, pos)
+                out[s:e] = session.run(None, {"position": pos[:e - s], "features": feat[:e - s]})[0]
+
+        if workers == 1:
+            work(0)
+        elif workers > 1:
+            for f in [self._pool.submit(work, i) for i in range(workers)]:
+                f.result()
+        return out
 
     def decode_points(self, latents, crop_lo, crop_hi, queries) -> np.ndarray:
         """Occupancy logits [B,M] at world query points [B,M,3] of each crop (outside the input volume
         the features are clamped to its border, as in the reference)."""
         q = _f32("queries", queries, (3,), 3)
-        return self._decode(latents, crop_lo, crop_hi, q, self.position_terms(q.reshape(-1, 3)))
+        b, m = q.shape[:2]
+        crops = self._crops(latents, crop_lo, crop_hi, b)
+        terms = self._axis_terms(q.reshape(-1, 3))
+
+        def chunk(volume_cl, lo, ext, s, e, feat, pos):
+            _points_chunk(volume_cl, q, terms, lo, ext, s, e, feat, pos)
+
+        return self._decode(*crops, m, chunk).reshape(b, m)
 
     def decode_grid(self, latents, crop_lo, crop_hi, query_lo, size: float = 1.0, n: int = 25) -> np.ndarray:
         """Logits [B,n,n,n] ([kx,ky,kz]) on the grid query_lo + k * size / n, k = 0..n-1 per axis."""
         qlo = _f32("query_lo", query_lo, (3,))
         if n < 1 or not size > 0:
             raise ValueError(f"need n >= 1 and size > 0, got n={n}, size={size}")
+        b = qlo.shape[0]
+        crops = self._crops(latents, crop_lo, crop_hi, b)
         axes = grid_axes(qlo, size, n)
-        q = _grid_points(axes).reshape(qlo.shape[0], n ** 3, 3)
-        return self._decode(latents, crop_lo, crop_hi, q, self.grid_position_terms(axes)).reshape(qlo.shape[0], n, n, n)
+        terms = self._axis_terms(np.ascontiguousarray(axes.reshape(b * n, 3)))     # [B n, 3, 32]
+
+        def chunk(volume_cl, lo, ext, s, e, feat, pos):
+            _grid_chunk(volume_cl, axes, terms, lo, ext, s, e, feat, pos)
+
+        return self._decode(*crops, n ** 3, chunk).reshape(b, n, n, n)
