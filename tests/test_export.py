@@ -233,6 +233,24 @@ def test_position_terms_match_torch_fc_p(fp32):
     assert np.abs(got - ref).max() <= 2e-5
 
 
+def test_decoder_mlp_graph_matches_torch(fp32, random_models_dir):
+    """decoder_mlp (every addition a Gemm's C input, the biases as weight rows of constant-1 columns) ==
+    torch's decoder MLP on the pos-enc and the features."""
+    import onnx
+
+    (_, decoder), g = nt.random_backbone(0), torch.Generator().manual_seed(6)
+    p = torch.rand(500, 3, generator=g) * 6 - 3
+    feat = torch.randn(500, 32, generator=g)
+    with torch.no_grad():
+        ref = decoder.mlp(nt.positional_encoding(p), feat).numpy()
+    feeds = {"position": fp32.position_terms(p.numpy()),
+             "features": np.concatenate([feat.numpy(), np.ones((500, 1), np.float32)], 1)}
+    got = fp32._s["decoder_mlp"].run(None, feeds)[0]
+    assert np.abs(got - ref).max() <= 2e-5
+    ops = {n.op_type for n in onnx.load(str(random_models_dir / "decoder_mlp.onnx")).graph.node}
+    assert ops <= {"Gemm", "Relu", "Squeeze", "Constant"}, ops
+
+
 def test_cheap_group_norms_match_torch():
     """The GroupNorm forms of the graphs that get INT8-quantized, and the channel-last sub-pixel decoder
     volume (both norm forms), against torch."""

@@ -9,7 +9,7 @@
 | fusion.onnx | latent_mean [B,128,6,6,6] | latents [B,128,6,6,6] |
 | decoder.onnx | latents [B,128,6,6,6] | volume [B,24,24,24,32] (channel-last: [z,y,x,C]) |
 | decoder_pos.onnx | points [K,3] f32 world | axis_terms [K,3,32]: fc_p's sin/cos columns of axis a on PE(p_a) |
-| decoder_mlp.onnx | position [K,32] (sum of the 3 axis terms), features [K,32] (trilinear samples of the volume) | logits [K] |
+| decoder_mlp.onnx | position [K,32] (sum of the 3 axis terms), features [K,33] (trilinear samples of the volume, then a constant 1) | logits [K] |
 
 The encoder's PointNet is split at its per-cell poolings: the runtime (nbx_edge.cell_pooling) does
 the binning, the max pooling between the blocks and the scatter-mean into the grid with numba, on
@@ -23,8 +23,8 @@ decoder runs channel-last, each stage's nearest-upsample + GN + conv as one sub-
 resolution (SubPixelUpConv).
 The decoder is split at the feature volume so that the runtime samples it its own way, and its MLP
 at the position term: fc_p(PE(p)) is a sum of one term per axis (PE is per axis, fc_p linear), so
-for a voxel's n^3 query grid the runtime evaluates decoder_pos on the 3 n axis values only; fc_p's
-bias moves into fc_c[0]'s (both are added to the same sum).
+for a voxel's n^3 query grid the runtime evaluates decoder_pos on the 3 n axis values only. The MLP's additions are GEMMs' C inputs, its
+biases folded into weight rows of constant-1 columns (DecoderMLPGraph).
 """
 
 from __future__ import annotations
@@ -270,21 +270,42 @@ class DecoderPosGraph(nn.Module):
 
 
 class DecoderMLPGraph(nn.Module):
-    """position [K,32] (fc_p(PE(p)) - fc_p.bias, from decoder_pos), features [K,32] -> logits [K]."""
+    """position [K,32] (fc_p(PE(p)) - fc_p.bias, from decoder_pos), features [K,33] (the trilinear
+    samples and a constant-1 column) -> logits [K].
+
+    Every addition is a GEMM's C input (Gemm y = A B + C): net + fc_c(features) with fc_c's bias as
+    the weight row of the 1 column, and block + residual as fc_1 with C = the block input. The biases
+    move where they are added to the same sum: fc_p's into fc_c[0]'s row, each block's fc_1 bias
+    into the next fc_c's row (the block output only feeds that sum); the last block's fc_1 bias is
+    the weight row of a constant-1 unit of its fc_0 (weight 0, bias 1, ReLU(1) = 1)."""
 
     def __init__(self, decoder: nt.Decoder):
         super().__init__()
-        self.dec = decoder
-        self.fc_c0 = copy.deepcopy(decoder.fc_c[0])
+        d = decoder
+        n = len(d.blocks)
+        rows = [d.fc_p.bias] + [d.blocks[i - 1].fc_1.bias for i in range(1, n)]
         with torch.no_grad():
-            self.fc_c0.bias += decoder.fc_p.bias
+            # [33, 32] per block: fc_c's weight (transposed) and its bias + the bias folded into it
+            self.w_c = nn.ParameterList([nn.Parameter(torch.cat([fc.weight.t(), (fc.bias + r)[None]]), requires_grad=False)
+                                         for fc, r in zip(d.fc_c, rows)])
+            self.w_0 = nn.ParameterList([nn.Parameter(b.fc_0.weight.t().clone(), requires_grad=False) for b in d.blocks])
+            self.b_0 = nn.ParameterList([nn.Parameter(b.fc_0.bias.clone(), requires_grad=False) for b in d.blocks])
+            self.w_1 = nn.ParameterList([nn.Parameter(b.fc_1.weight.t().clone(), requires_grad=False) for b in d.blocks])
+            last = d.blocks[-1]
+            h = last.fc_0.weight.shape[0]
+            self.w_0[-1] = nn.Parameter(torch.cat([last.fc_0.weight.t(), last.fc_0.weight.new_zeros(h, 1)], 1),
+                                        requires_grad=False)
+            self.b_0[-1] = nn.Parameter(torch.cat([last.fc_0.bias, last.fc_0.bias.new_ones(1)]), requires_grad=False)
+            self.w_1[-1] = nn.Parameter(torch.cat([last.fc_1.weight.t(), last.fc_1.bias[None]]), requires_grad=False)
+        assert all(b.shortcut is None for b in d.blocks)
+        self.fc_out = d.fc_out
 
     def forward(self, position, features):
-        d = self.dec
         net = position
-        for i, (fc_c, block) in enumerate(zip(d.fc_c, d.blocks)):
-            net = block(net + (self.fc_c0 if i == 0 else fc_c)(features))
-        return d.fc_out(torch.relu(net)).squeeze(-1)
+        for w_c, w_0, b_0, w_1 in zip(self.w_c, self.w_0, self.b_0, self.w_1):
+            u = torch.addmm(net, features, w_c)
+            net = torch.addmm(u, torch.relu(torch.addmm(b_0, torch.relu(u), w_0)), w_1)
+        return self.fc_out(torch.relu(net)).squeeze(-1)
 
 
 def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, exact_norm: bool = True):
@@ -310,7 +331,8 @@ def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, 
                     {"latents": {0: "b"}, "volume": {0: "b"}}),
         "decoder_pos": (DecoderPosGraph(decoder), (torch.rand(k, 3, generator=g),), ["points"], ["axis_terms"],
                         {"points": {0: "k"}, "axis_terms": {0: "k"}}),
-        "decoder_mlp": (DecoderMLPGraph(decoder), (torch.randn(k, 32, generator=g), torch.randn(k, 32, generator=g)),
+        "decoder_mlp": (DecoderMLPGraph(decoder), (torch.randn(k, 32, generator=g),
+                                                   torch.cat([torch.randn(k, 32, generator=g), torch.ones(k, 1)], 1)),
                         ["position", "features"], ["logits"],
                         {"position": {0: "k"}, "features": {0: "k"}, "logits": {0: "k"}}),
     }

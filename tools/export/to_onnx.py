@@ -301,7 +301,8 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int 
             q = q[:, rng.choice(q.shape[1], mlp_points, replace=False)]
             feat = rt.sample_volume(nets.feature_volume(fused), (q - lo[:, None]) / (hi - lo)[:, None])
             feeds["decoder_pos"].append({"points": q[0]})
-            feeds["decoder_mlp"].append({"position": nets.position_terms(q[0]), "features": feat[0]})
+            feeds["decoder_mlp"].append({"position": nets.position_terms(q[0]),
+                                         "features": np.concatenate([feat[0], np.ones((mlp_points, 1), np.float32)], 1)})
     return feeds
 
 
