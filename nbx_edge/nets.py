@@ -110,27 +110,20 @@ def _sample_into(volume_cl, b, px, py, pz, feat, k):
     x0 = int(np.floor(ix))
     y0 = int(np.floor(iy))
     z0 = int(np.floor(iz))
-    # weights and summation order as torch's 3-D grid sampler: (x, y, z) products, corners z-y-x
-    wx = (np.float32(x0 + 1) - ix, ix - np.float32(x0))
-    wy = (np.float32(y0 + 1) - iy, iy - np.float32(y0))
-    wz = (np.float32(z0 + 1) - iz, iz - np.float32(z0))
+    # weights and summation order as torch's 3-D grid sampler: (x, y, z) products, corners z-y-x. A
+    # corner past the border (index size - 1 + 1) has weight 0: it reads the border voxel instead,
+    # adding an exact 0
+    wx0, wx1 = np.float32(x0 + 1) - ix, ix - np.float32(x0)
+    wy0, wy1 = np.float32(y0 + 1) - iy, iy - np.float32(y0)
+    wz0, wz1 = np.float32(z0 + 1) - iz, iz - np.float32(z0)
+    x1, y1, z1 = min(x0 + 1, ww - 1), min(y0 + 1, hh - 1), min(z0 + 1, dd - 1)
+    v = volume_cl[b]
+    w0, w1, w2, w3 = wx0 * wy0 * wz0, wx1 * wy0 * wz0, wx0 * wy1 * wz0, wx1 * wy1 * wz0
+    w4, w5, w6, w7 = wx0 * wy0 * wz1, wx1 * wy0 * wz1, wx0 * wy1 * wz1, wx1 * wy1 * wz1
     for c in range(nc):
-        feat[k, c] = 0.0
-    for dz in range(2):
-        z = z0 + dz
-        if z >= dd:
-            continue
-        for dy in range(2):
-            y = y0 + dy
-            if y >= hh:
-                continue
-            for dx in range(2):
-                x = x0 + dx
-                if x >= ww:
-                    continue
-                w = wx[dx] * wy[dy] * wz[dz]
-                for c in range(nc):
-                    feat[k, c] += w * volume_cl[b, z, y, x, c]
+        feat[k, c] = (((((((w0 * v[z0, y0, x0, c] + w1 * v[z0, y0, x1, c]) + w2 * v[z0, y1, x0, c])
+                          + w3 * v[z0, y1, x1, c]) + w4 * v[z1, y0, x0, c]) + w5 * v[z1, y0, x1, c])
+                       + w6 * v[z1, y1, x0, c]) + w7 * v[z1, y1, x1, c])
     if feat.shape[1] > nc:
         feat[k, nc] = 1.0
 
