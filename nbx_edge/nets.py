@@ -293,7 +293,9 @@ class Nets:
         hi = lo + np.float32(self.input_size_m)
         pts = np.full((16, 3), self.input_size_m / 2, np.float32)
         lat = self.encode(pts, np.arange(16) % 2, lo, hi)
-        self.decode_grid(self.fuse(lat), lo, hi, lo + 0.1, n=4)
+        fused = self.fuse(lat)
+        self.decode_grid(fused, lo, hi, lo + 0.1, n=4)
+        self.decode_points(fused, lo, hi, np.broadcast_to(pts[:4], (2, 4, 3)))
         pos = np.zeros((8, self.feature_channels), np.float32)
         feat = np.ones((8, self._mlp_feature_cols), np.float32)
         for session in self._mlp_s[1:]:
