@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -249,6 +250,41 @@ def test_decoder_mlp_graph_matches_torch(fp32, random_models_dir):
     assert np.abs(got - ref).max() <= 2e-5
     ops = {n.op_type for n in onnx.load(str(random_models_dir / "decoder_mlp.onnx")).graph.node}
     assert ops <= {"Gemm", "Relu", "Squeeze", "Constant"}, ops
+
+
+def test_folder_with_32_column_decoder_mlp_still_decodes(fp32, random_models_dir, frame, tmp_path):
+    """A folder exported before the constant-1 feature column (decoder_mlp features [K,32], fc_p's bias
+    in fc_c[0]'s, plain Adds) decodes the same logits."""
+    import onnx
+
+    class OldMLP(torch.nn.Module):
+        def __init__(self, dec):
+            super().__init__()
+            self.dec, self.b_p = dec, dec.fc_p.bias
+
+        def forward(self, position, features):
+            net = position + self.b_p
+            for fc_c, block in zip(self.dec.fc_c, self.dec.blocks):
+                net = block(net + fc_c(features))
+            return self.dec.fc_out(torch.relu(net)).squeeze(-1)
+
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    x = torch.zeros(4, 32)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")     # the TorchScript exporter's deprecation notices
+        torch.onnx.export(OldMLP(nt.random_backbone(0)[1]).eval(), (x, x), str(d / "decoder_mlp.onnx"),
+                          input_names=["position", "features"], output_names=["logits"], opset_version=OPSET,
+                          dynamic_axes={"position": {0: "k"}, "features": {0: "k"}, "logits": {0: "k"}}, dynamo=False)
+    assert onnx.load(str(d / "decoder_mlp.onnx")).graph.input[1].type.tensor_type.shape.dim[1].dim_value == 32
+    m = json.loads((d / "manifest.json").read_text())
+    m["files"]["decoder_mlp.onnx"]["sha256"] = rt.sha256_of(d / "decoder_mlp.onnx")
+    (d / "manifest.json").write_text(json.dumps(m))
+    old = rt.Nets.load(d, "fp32")
+    lat = fp32.fuse(fp32.encode(frame.points, frame.crop_index, frame.crop_lo, frame.crop_hi))
+    a = old.decode_grid(lat, frame.crop_lo, frame.crop_hi, frame.voxel_lo, n=9)
+    b = fp32.decode_grid(lat, frame.crop_lo, frame.crop_hi, frame.voxel_lo, n=9)
+    assert np.abs(a - b).max() <= 1e-5
 
 
 def test_cheap_group_norms_match_torch():
