@@ -48,7 +48,7 @@ def tiny(tmp_path_factory):
 
 
 def test_shipped_configs_parse():
-    for stage in ("backbone", "backbone_dilated", "fusion"):
+    for stage in ("backbone", "backbone_dilated", "fusion", "fusion_dilated"):
         cfg = common.load_config(CONFIGS / f"{stage}.yaml")
         data = get_data_config(cfg)
         assert data.crops.n_queries == 2048 and data.splits
