@@ -192,9 +192,10 @@ def pooling_plan(points: np.ndarray, crop_index: np.ndarray, crop_lo: np.ndarray
                        crop_lo.shape[0])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pool_concat(net, row_src, seg_start, out):
-    """out[r] = [net[row_src[r]], max over the rows of r's segment] ([R, 2C])."""
+    """out[r] = [net[row_src[r]], max over the rows of r's segment] ([R, 2C]); nogil: the PointNet
+    workers run it on their chunks."""
     c = net.shape[1]
     m = np.empty(c, np.float32)
     for s in range(seg_start.shape[0] - 1):
@@ -220,6 +221,31 @@ def pool_concat(net: np.ndarray, plan: PoolingPlan, first: bool) -> np.ndarray:
     src = plan.row_point if first else np.arange(plan.row_point.shape[0], dtype=np.int64)
     out = np.empty((plan.row_point.shape[0], 2 * net.shape[1]), np.float32)
     return _pool_concat(np.ascontiguousarray(net, np.float32), src, plan.seg_start, out)
+
+
+@dataclass
+class RowChunk:
+    """Rows r0:r1 of a plan, whole segments only: seg_start [S_c+1] the chunk's segment starts
+    relative to r0 (so a chunk pools like a plan of its own)."""
+    r0: int
+    r1: int
+    seg_start: np.ndarray
+
+
+def row_chunks(plan: PoolingPlan, rows: int) -> list[RowChunk]:
+    """The plan's rows cut into chunks of about `rows` rows at segment boundaries (a chunk ends at the
+    first boundary at or past each multiple of `rows`; one segment longer than that is one chunk)."""
+    seg = plan.seg_start
+    n_rows = int(seg[-1])
+    cuts = np.unique(np.concatenate([[0], np.searchsorted(seg, np.arange(rows, n_rows, rows)), [seg.shape[0] - 1]]))
+    return [RowChunk(int(seg[a]), int(seg[b]), seg[a:b + 1] - seg[a]) for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def pool_concat_chunk(net: np.ndarray, row_src: np.ndarray, chunk: RowChunk) -> np.ndarray:
+    """`pool_concat` of one chunk: [r1 - r0, 2C] from net rows row_src [r1 - r0] (plan.row_point[r0:r1]
+    on block 0's per-point output, else arange over the chunk's own [r1 - r0, C] rows). nogil."""
+    out = np.empty((chunk.r1 - chunk.r0, 2 * net.shape[1]), np.float32)
+    return _pool_concat(np.ascontiguousarray(net, np.float32), row_src, chunk.seg_start, out)
 
 
 @njit(cache=True)

@@ -45,6 +45,8 @@ CONV24_GRAPHS = ("encoder_conv24_1", "encoder_conv24_2")
 GRAPHS = POINTNET_GRAPHS + CONV24_GRAPHS + ("encoder", "fusion", "decoder", "decoder_pos", "decoder_mlp")
 PRECISIONS = ("int8", "fp32")
 _MLP_CHUNK = 2048        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident
+_PN_CHUNK = 2048         # PointNet rows per chunk (cut at segment boundaries) of a PointNet worker
+_PN_ALIGN = 64           # block 0's chunks start at multiples of this many points (see Nets._pointnet)
 
 
 class ModelError(RuntimeError):
@@ -223,12 +225,16 @@ def _f32(name: str, a, shape_tail: tuple, ndim: int | None = None) -> np.ndarray
 class Nets:
     """Encoder, fusion and decoder sessions of one model folder, created once and warmed up."""
 
-    def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str, mlp_sessions=()):
+    def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str, mlp_sessions=(),
+                 pointnet_sessions=()):
         self._s = sessions
-        # decoder_mlp as several 1-thread sessions, one per worker over interleaved chunks: its small
-        # GEMMs scale better across cores that way than with intra-op threads (sync per node)
+        # decoder_mlp and the PointNet blocks as several 1-thread sessions, one per worker over interleaved
+        # chunks: their small row-wise GEMMs scale better across cores that way than with intra-op
+        # threads (sync per node). pointnet_sessions: per worker, its sessions of POINTNET_GRAPHS
         self._mlp_s = list(mlp_sessions) or [sessions["decoder_mlp"]]
-        self._pool = ThreadPoolExecutor(len(self._mlp_s), thread_name_prefix="nbx-mlp") if len(self._mlp_s) > 1 else None
+        self._pn_s = [tuple(w) for w in pointnet_sessions] or [tuple(sessions[g] for g in POINTNET_GRAPHS)]
+        n_workers = max(len(self._mlp_s), len(self._pn_s))
+        self._pool = ThreadPoolExecutor(n_workers, thread_name_prefix="nbx-rows") if n_workers > 1 else None
         self.manifest = manifest
         self.model_dir = Path(model_dir)
         self.precision = precision
@@ -249,7 +255,7 @@ class Nets:
              spinning: bool = False, optimization: str = "all", verify: bool = True) -> "Nets":
         """Open `model_dir` (default: `default_model_dir()`), verify the manifest hashes, create and
         warm up the sessions. precision: "int8" (static QDQ) or "fp32"; threads: ORT intra-op threads
-        (decoder_mlp: that many 1-thread sessions over interleaved chunks instead);
+        (decoder_mlp and the PointNet blocks: that many 1-thread sessions over interleaved chunks instead);
         spinning: let idle ORT threads spin (lower latency, burns CPU); optimization: ORT graph
         optimisation level "basic" | "extended" | "all"."""
         import onnxruntime as ort
@@ -283,13 +289,17 @@ class Nets:
         # several threads and glibc's heaps fragment; soak (tools/soak.py --max-voxels 400 --threads 2),
         # RSS at frames 0/60/120: arena 365/606/607 MiB (flat after frame 60), no arena 265/850/1303 MiB
         so.enable_cpu_mem_arena = True
-        sessions = {g: ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
-                    for g in GRAPHS if g != "decoder_mlp"}
+        row_graphs = POINTNET_GRAPHS + ("decoder_mlp",)
+
+        def session(g):
+            return ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
+
+        sessions = {g: session(g) for g in GRAPHS if g not in row_graphs}
         so.intra_op_num_threads = 1
-        mlp = [ort.InferenceSession(str(model_dir / files["decoder_mlp"]), so, providers=["CPUExecutionProvider"])
-               for _ in range(int(threads))]
-        sessions["decoder_mlp"] = mlp[0]
-        nets = cls(sessions, manifest, model_dir, precision, mlp)
+        workers = [{g: session(g) for g in row_graphs} for _ in range(int(threads))]
+        sessions.update(workers[0])
+        nets = cls(sessions, manifest, model_dir, precision, [w["decoder_mlp"] for w in workers],
+                   [[w[g] for g in POINTNET_GRAPHS] for w in workers])
         nets._warm_up()
         return nets
 
@@ -305,6 +315,10 @@ class Nets:
         feat = np.ones((8, self._mlp_feature_cols), np.float32)
         for session in self._mlp_s[1:]:
             session.run(None, {"position": pos, "features": feat})
+        for blocks in self._pn_s[1:]:
+            net = blocks[0].run(None, {"points": pts})[0]
+            for block in blocks[1:]:
+                net = block.run(None, {"x": np.concatenate([net, net], axis=1)})[0]
 
     # ------------------------------------------------------------------ nets
 
@@ -359,10 +373,50 @@ class Nets:
         plan = cp.pooling_plan(pts, ci, lo, hi, share=share_cells)
         if plan.row_point.shape[0] == 0:
             return plan, None
-        net = self._s[POINTNET_GRAPHS[0]].run(None, {"points": plan.points})[0]
-        for i, g in enumerate(POINTNET_GRAPHS[1:]):
-            net = self._s[g].run(None, {"x": cp.pool_concat(net, plan, first=i == 0)})[0]
-        return plan, net
+        return plan, self._pointnet(plan)
+
+    def _run_workers(self, workers: int, work) -> None:
+        """work(i, workers) for i in 0..workers-1 on the pool (worker i takes items i::workers); a single
+        worker runs in the calling thread, none not at all."""
+        if workers == 1:
+            work(0, 1)
+        elif workers > 1:
+            for f in [self._pool.submit(work, i, workers) for i in range(workers)]:
+                f.result()
+
+    def _pointnet(self, plan: cp.PoolingPlan, chunk_rows: int = _PN_CHUNK) -> np.ndarray:
+        """PointNet features [R,32] of a plan's rows. Each worker runs its own 1-thread block sessions:
+        block 0 over chunks of the unique points, then blocks 1..4 and the poolings between them over
+        chunks of whole segments (`cp.row_chunks`), with no sync between blocks. The graphs are row-wise
+        and the pooling per segment, so the chunks give the floats of one call, given that block 0's
+        chunks are _PN_ALIGN points long: its positional encoding's Sin/Cos take a vector path over whole
+        SIMD vectors and a scalar path (other floats) on the tail, so every chunk but the last is whole
+        vectors (any row count works for blocks 1..4: GEMMs, Relu, Add)."""
+        pts = plan.points
+        hidden = self._pn_s[0][1].get_inputs()[0].shape[-1] // 2          # block 1 reads [R, 2 hidden]
+        net0 = np.empty((pts.shape[0], hidden), np.float32)
+        out = np.empty((plan.row_point.shape[0], self.feature_channels), np.float32)
+        step = max(_PN_ALIGN, chunk_rows // _PN_ALIGN * _PN_ALIGN)
+        spans = [(s, min(s + step, pts.shape[0])) for s in range(0, pts.shape[0], step)]
+        chunks = cp.row_chunks(plan, chunk_rows)
+
+        def block0(i, workers):
+            for s, e in spans[i::workers]:
+                net0[s:e] = self._pn_s[i][0].run(None, {"points": pts[s:e]})[0]
+
+        def blocks(i, workers):
+            for c in chunks[i::workers]:
+                x = cp.pool_concat_chunk(net0, plan.row_point[c.r0:c.r1], c)
+                local = np.arange(c.r1 - c.r0, dtype=np.int64)
+                for j, block in enumerate(self._pn_s[i][1:]):
+                    net = block.run(None, {"x": x})[0]
+                    if j < len(POINTNET_GRAPHS) - 2:
+                        x = cp.pool_concat_chunk(net, local, c)
+                out[c.r0:c.r1] = net
+
+        self._run_workers(min(len(self._pn_s), len(spans)), block0)
+        self._run_workers(min(len(self._pn_s), len(chunks)), blocks)
+        return out
 
     def _occupied_cells(self, pts, ci, lo, hi, share_cells: bool):
         """(keys [K] b * 24^3 + cell, scatter-mean features [K,32]) of the occupied grid cells."""
@@ -422,9 +476,8 @@ class Nets:
         total = lo.shape[0] * n_queries
         out = np.empty(total, np.float32)
         chunks = [(s, min(s + _MLP_CHUNK, total)) for s in range(0, total, _MLP_CHUNK)]
-        workers = min(len(self._mlp_s), len(chunks))
 
-        def work(i):
+        def work(i, workers):
             session = self._mlp_s[i]
             feat = np.empty((_MLP_CHUNK, self._mlp_feature_cols), np.float32)
             pos = np.empty((_MLP_CHUNK, self.feature_channels), np.float32)
@@ -432,11 +485,7 @@ class Nets:
                 chunk_fn(volume_cl, lo, ext, s, e, feat, pos)
                 out[s:e] = session.run(None, {"position": pos[:e - s], "features": feat[:e - s]})[0]
 
-        if workers == 1:
-            work(0)
-        elif workers > 1:
-            for f in [self._pool.submit(work, i) for i in range(workers)]:
-                f.result()
+        self._run_workers(min(len(self._mlp_s), len(chunks)), work)
         return out
 
     def decode_points(self, latents, crop_lo, crop_hi, queries) -> np.ndarray:
