@@ -45,7 +45,10 @@ CONV24_GRAPHS = ("encoder_conv24_1", "encoder_conv24_2")
 GRAPHS = POINTNET_GRAPHS + CONV24_GRAPHS + ("encoder", "fusion", "decoder", "decoder_pos", "decoder_mlp")
 PRECISIONS = ("int8", "fp32")
 _MLP_CHUNK = 2048        # query points per decoder_mlp call: keeps its 32-wide layers cache-resident
-_PN_CHUNK = 2048         # PointNet rows per chunk (cut at segment boundaries) of a PointNet worker
+# PointNet rows per chunk (cut at segment boundaries) of a PointNet worker: a chunk's activations stay
+# cache-resident through the 5 blocks. 30 Redwood frames (12.6k rows each), 1 worker, shared 2-core
+# machine (tools/bench_pointnet.py): 16-20 ms/frame at 512-1024 rows, 25-35 in one call per block
+_PN_CHUNK = 1024
 _PN_ALIGN = 64           # block 0's chunks start at multiples of this many points (see Nets._pointnet)
 
 
