@@ -391,10 +391,11 @@ class Nets:
         """PointNet features [R,32] of a plan's rows. Each worker runs its own 1-thread block sessions:
         block 0 over chunks of the unique points, then blocks 1..4 and the poolings between them over
         chunks of whole segments (`cp.row_chunks`), with no sync between blocks. The graphs are row-wise
-        and the pooling per segment, so the chunks give the floats of one call, given that block 0's
-        chunks are _PN_ALIGN points long: its positional encoding's Sin/Cos take a vector path over whole
-        SIMD vectors and a scalar path (other floats) on the tail, so every chunk but the last is whole
-        vectors (any row count works for blocks 1..4: GEMMs, Relu, Add)."""
+        and the pooling per segment, so the chunks give the floats of one call, provided block 0's chunks
+        are multiples of _PN_ALIGN points: its positional encoding's Sin/Cos take a vector path over whole
+        SIMD vectors and a scalar path (other floats) on the tail, so every chunk but the last must be
+        whole vectors (chunks of 333 points differ in the last bit; blocks 1..4 (GEMMs, Relu, Add) take
+        any row count)."""
         pts = plan.points
         hidden = self._pn_s[0][1].get_inputs()[0].shape[-1] // 2          # block 1 reads [R, 2 hidden]
         net0 = np.empty((pts.shape[0], hidden), np.float32)
