@@ -23,7 +23,7 @@ from tools.export import nets_torch as nets
 from tools.train.crops import backproject, subsample
 
 FRAME_KEYS = ("step", "crops_seen", "wall_s", "sessions", "best_iou", "best_step", "tau_occ", "best_l_rec",
-              "last_val", "backbone")
+              "last_val", "backbone", "label_dilate_m", "finetuned_from")
 
 
 def sim_calibration_frames(n_frames: int, scene_seed: int = 990000, sample: float = 0.05):
