@@ -202,3 +202,7 @@ def eval_cmd(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     typer.echo(f"wrote {out}/results.json, {out}/table.md, {out}/recall_vs_sigma.png, {out}/safety_vs_sigma.png")
+
+
+if __name__ == "__main__":   # python -m nbx_edge.cli ...
+    app()

@@ -275,8 +275,12 @@ class Nets:
         model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
         manifest = read_manifest(model_dir)
         files = manifest["graphs"].get(precision)
-        if not isinstance(files, dict) or not all(g in files for g in GRAPHS):
-            missing = [g for g in GRAPHS if not isinstance(files, dict) or g not in files]
+        if not isinstance(files, dict):
+            raise ModelError(f"{model_dir / MANIFEST_NAME}: no {precision!r} graphs in this folder (it has "
+                             f"{sorted(manifest['graphs'])}): load another precision, or export {precision!r} "
+                             f"with tools/export/to_onnx.py (an fp32-only export skips INT8)")
+        if not all(g in files for g in GRAPHS):
+            missing = [g for g in GRAPHS if g not in files]
             raise ModelError(f"{model_dir / MANIFEST_NAME}: no complete {precision!r} graph set {GRAPHS}: missing "
                              f"{missing} (precisions listed: {sorted(manifest['graphs'])}; a folder exported before "
                              f"this runtime's graph set: re-export it with tools/export/to_onnx.py)")

@@ -353,3 +353,15 @@ def test_folder_without_sparse_stage_graphs_is_refused(random_models_dir, tmp_pa
     for p in ("int8", "fp32"):
         with pytest.raises(rt.ModelError, match=r"missing \['encoder_conv24_1', 'encoder_conv24_2'\].*re-export"):
             rt.Nets.load(d, p)
+
+
+def test_folder_without_a_precision_names_what_it_has(random_models_dir, tmp_path):
+    """An fp32-only export asked for INT8: the error says which precisions the folder has, not 're-export'."""
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    m = json.loads((d / "manifest.json").read_text())
+    del m["graphs"]["int8"]
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(rt.ModelError, match=r"no 'int8' graphs in this folder \(it has \['fp32'\]\)"):
+        rt.Nets.load(d, "int8")
+    assert rt.Nets.load(d, "fp32", verify=False).precision == "fp32"
