@@ -252,6 +252,8 @@ class Nets:
         # decoder_mlp's features input: [K,32] or [K,33] with a constant-1 column (its biases as weight rows)
         cols = {i.name: i.shape[-1] for i in self._mlp_s[0].get_inputs()}.get("features")
         self._mlp_feature_cols = cols if isinstance(cols, int) else self.feature_channels
+        self._pn_hidden = self._pn_s[0][1].get_inputs()[0].shape[-1] // 2   # block 1 reads [R, 2 hidden]
+        self._conv24 = [lambda t, s=self._s[g]: s.run(None, {"table": t})[0] for g in CONV24_GRAPHS]
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
@@ -349,8 +351,7 @@ class Nets:
         return self._pooled(*ss.active_cells(g), g.shape[0])
 
     def _pooled(self, keys, x, n_crops: int) -> np.ndarray:
-        gemm = [lambda t, s=self._s[g]: s.run(None, {"table": t})[0] for g in CONV24_GRAPHS]
-        return ss.pooled_stage(keys, x, n_crops, *gemm)
+        return ss.pooled_stage(keys, x, n_crops, *self._conv24)
 
     @staticmethod
     def _encoder_inputs(points, crop_index, crop_lo, crop_hi):
@@ -401,8 +402,7 @@ class Nets:
         whole vectors (chunks of 333 points differ in the last bit; blocks 1..4 (GEMMs, Relu, Add) take
         any row count)."""
         pts = plan.points
-        hidden = self._pn_s[0][1].get_inputs()[0].shape[-1] // 2          # block 1 reads [R, 2 hidden]
-        net0 = np.empty((pts.shape[0], hidden), np.float32)
+        net0 = np.empty((pts.shape[0], self._pn_hidden), np.float32)
         out = np.empty((plan.row_point.shape[0], self.feature_channels), np.float32)
         step = max(_PN_ALIGN, chunk_rows // _PN_ALIGN * _PN_ALIGN)
         spans = [(s, min(s + step, pts.shape[0])) for s in range(0, pts.shape[0], step)]
@@ -441,7 +441,7 @@ class Nets:
 
     def feature_grid(self, points, crop_index, crop_lo, crop_hi, share_cells: bool = True) -> np.ndarray:
         """The encoder's scatter-mean PointNet features [B,32,24,24,24] ([C,z,y,x]) of encode()'s
-        inputs (the U-Net's input; the INT8 calibration feeds it)."""
+        inputs (the dense torch U-Net's input; `pooled_grid` turns it into the `encoder` graph's)."""
         return self._feature_grid(*self._encoder_inputs(points, crop_index, crop_lo, crop_hi), share_cells)
 
     def fuse(self, latent_mean) -> np.ndarray:
@@ -451,7 +451,7 @@ class Nets:
 
     def feature_volume(self, latents) -> np.ndarray:
         """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24] (a view of the graph's
-        channel-last [B,24,24,24,32], which is what sample_volume reads)."""
+        channel-last [B,24,24,24,32]; decoding reads that output directly)."""
         z = _f32("latents", latents, self.latent_shape, 5)
         return self._s["decoder"].run(None, {"latents": z})[0].transpose(0, 4, 1, 2, 3)
 

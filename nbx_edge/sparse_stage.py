@@ -35,8 +35,8 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-GRID = 24
-N_CELLS = GRID ** 3
+from nbx_edge.cell_pooling import GRID, N_CELLS
+
 POOLED = GRID // 2
 TAPS = 27
 N_CLASS1 = 27            # conv1 background classes (3 per axis)
@@ -301,19 +301,17 @@ def input_table(keys: np.ndarray, x: np.ndarray, n_crops: int, eps: float = EPS)
     return _norm_table(h, crop, keys.shape[0], n_bg, GROUPS, eps)
 
 
-def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm, gemm2: TableGemm,
-                 eps: float = EPS, book: RuleBook | None = None) -> np.ndarray:
+def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm, gemm2: TableGemm) -> np.ndarray:
     """keys [K] int64 (b * 24^3 + cell, distinct), x [K, 32] their grid values (every other cell 0)
-    -> maxpool(stage24(grid)) [B, 32, 12, 12, 12]. gemm1/gemm2 run `encoder_conv24_{1,2}`;
-    book: a precomputed rulebook(keys, n_crops)."""
+    -> maxpool(stage24(grid)) [B, 32, 12, 12, 12]. gemm1/gemm2 run `encoder_conv24_{1,2}`."""
     keys = np.ascontiguousarray(keys, np.int64)
     x = np.ascontiguousarray(x, np.float32)
     if x.ndim != 2 or x.shape[0] != keys.shape[0]:
         raise ValueError(f"x: expected [{keys.shape[0]}, C] (one row per key), got {x.shape}")
-    book = rulebook(keys, n_crops) if book is None else book
-    h1 = _tap_sum(np.ascontiguousarray(gemm1(input_table(keys, x, n_crops, eps))), book.idx1)
+    book = rulebook(keys, n_crops)
+    h1 = _tap_sum(np.ascontiguousarray(gemm1(input_table(keys, x, n_crops))), book.idx1)
     r1 = book.cells1.shape[0]
-    t2 = _norm_table(h1, book.cells1 // N_CELLS, r1, book.n_bg1, GROUPS, eps)
+    t2 = _norm_table(h1, book.cells1 // N_CELLS, r1, book.n_bg1, GROUPS, EPS)
     h2 = _tap_sum(np.ascontiguousarray(gemm2(t2)), book.idx2)
     return _maxpool(h2, book.map2, book.cells2.shape[0], n_crops)
 

@@ -16,7 +16,7 @@ The encoder's U-Net runs its 24^3 stage (GN -> conv -> ReLU twice, maxpool) on t
 and their dilations only (nbx_edge.sparse_stage: numba rulebook, statistics, tap sums; the GEMMs
 here), exactly, and the 12^3 and 6^3 stages densely.
 The encoder's PointNet is split at its per-cell poolings: the runtime (nbx_edge.cell_pooling) does
-the binning, the max pooling between the blocks and the scatter-mean into the grid with numba, on
+the binning, the max pooling between the blocks and the scatter-mean onto the occupied cells with numba, on
 rows ordered by cell, sharing the cells that overlapping crops have in common (no scatter ops: ORT's
 ScatterND reductions race between intra-op threads, its ScatterElements is slow).
 Restructurings against the plain trace (same

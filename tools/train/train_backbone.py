@@ -156,7 +156,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         labels = float(state.get("label_dilate_m", 0.0))
         if labels != data.crops.label_dilate_m:   # a fine-tune on other labels: its validations are not comparable
             print(f"labels change (label_dilate_m {labels:g} -> {data.crops.label_dilate_m:g}): best validation reset")
-            state.update(best_iou=0.0, tau_occ=None, finetuned_from={"checkpoint": str(path), "step": state["step"],
+            state.update(best_iou=0.0, best_step=None, tau_occ=None, finetuned_from={"checkpoint": str(path), "step": state["step"],
                                                                      "label_dilate_m": labels})
     state["label_dilate_m"] = data.crops.label_dilate_m
     state["sessions"] = state.get("sessions", 0) + 1
