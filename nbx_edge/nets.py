@@ -336,17 +336,25 @@ class Nets:
         input-volume bounds -> latents [B,128,6,6,6]. Every point must lie in its crop (bounds inclusive).
         share_cells: run the PointNet once for the cells that overlapping crops share (same result;
         False runs every (point, crop) pair, as the reference)."""
+        return self.encode_pooled(self.pooled(points, crop_index, crop_lo, crop_hi, share_cells))
+
+    def pooled(self, points, crop_index, crop_lo, crop_hi, share_cells: bool = True) -> np.ndarray:
+        """encode()'s inputs -> the 24^3 stage and maxpool [B,32,12,12,12] (the `encoder` graph's input,
+        which the INT8 calibration feeds it)."""
         pts, ci, lo, hi = self._encoder_inputs(points, crop_index, crop_lo, crop_hi)
-        keys, x = self._occupied_cells(pts, ci, lo, hi, share_cells)
-        return self._s["encoder"].run(None, {"pooled": self._pooled(keys, x, lo.shape[0])})[0]
+        return self._pooled(*self._occupied_cells(pts, ci, lo, hi, share_cells), lo.shape[0])
+
+    def encode_pooled(self, pooled: np.ndarray) -> np.ndarray:
+        """[B,32,12,12,12] (`pooled` / `pooled_grid`) -> latents [B,128,6,6,6] (the 12^3 and 6^3 stages)."""
+        return self._s["encoder"].run(None, {"pooled": pooled})[0]
 
     def encode_grid(self, grid) -> np.ndarray:
         """Feature grids [B,32,24,24,24] ([C,z,y,x], e.g. `feature_grid`) -> latents [B,128,6,6,6]."""
-        return self._s["encoder"].run(None, {"pooled": self.pooled_grid(grid)})[0]
+        return self.encode_pooled(self.pooled_grid(grid))
 
     def pooled_grid(self, grid) -> np.ndarray:
         """Feature grids [B,32,24,24,24] -> the U-Net's 24^3 stage and maxpool [B,32,12,12,12] (the
-        `encoder` graph's input; the INT8 calibration feeds it)."""
+        `encoder` graph's input, from a dense grid)."""
         g = _f32("grid", grid, (self.feature_channels, self.grid, self.grid, self.grid), 5)
         return self._pooled(*ss.active_cells(g), g.shape[0])
 

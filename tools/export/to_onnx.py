@@ -293,8 +293,9 @@ def _calibration_feeds(nets: rt.Nets, frames, mlp_points: int = 2048, seed: int 
             m = fc.crop_index == b
             pts, ci = fc.points[m], np.zeros(int(m.sum()), np.int64)
             lo, hi = fc.crop_lo[b:b + 1], fc.crop_hi[b:b + 1]
-            feeds["encoder"].append({"pooled": nets.pooled_grid(nets.feature_grid(pts, ci, lo, hi))})
-            lat = nets.encode(pts, ci, lo, hi)
+            pooled = nets.pooled(pts, ci, lo, hi)
+            feeds["encoder"].append({"pooled": pooled})
+            lat = nets.encode_pooled(pooled)
             feeds["fusion"].append({"latent_mean": lat})
             fused = nets.fuse(lat)
             feeds["decoder"].append({"latents": fused})
