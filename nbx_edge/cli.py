@@ -177,7 +177,8 @@ def eval_cmd(
     queries: int = typer.Option(None, "--queries", help="nbx occupancy nodes per voxel axis (default 25; 13 at 0.5 m)"),
     decode_every_frame: bool = typer.Option(False, "--decode-every-frame", help="nbx decodes every frame (onboard)"),
     precision: str = typer.Option("int8", "--precision", help="nbx model precision: int8 | fp32"),
-    tau_occ: float = typer.Option(None, "--tau-occ", help="nbx occupancy threshold (default: the models' tau_occ)"),
+    tau_occ: str = typer.Option(None, "--tau-occ", help="nbx occupancy threshold(s), comma-separated: each is "
+                                "scored on the same map (default: the models' tau_occ)"),
     samples: int = typer.Option(500_000, "--samples", help="surface samples per mesh"),
     segments: int = typer.Option(2000, "--segments", help="planner segments per radius"),
     reference_voxel: float = typer.Option(0.01, "--reference-voxel", help="Redwood reference TSDF voxel (m)"),
@@ -195,8 +196,8 @@ def eval_cmd(
             noise_seed=seed, n_samples=samples, n_segments=segments, reference_voxel_m=reference_voxel,
             progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
                                                 "model_precision": precision, "decode_every_frame": decode_every_frame,
-                                                "queries_per_axis": queries,
-                                                "edge_overrides": {} if tau_occ is None else {"tau_occ": tau_occ}})
+                                                "queries_per_axis": queries},
+            tau_occ=tuple(float(t) for t in tau_occ.split(",")) if tau_occ else ())
         run_eval(config)
     except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError
         typer.echo(f"error: {e}", err=True)

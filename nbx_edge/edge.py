@@ -55,17 +55,15 @@ class Edge:
         self.config = config if config is not None else EdgeConfig()
         self.config.validate()
         self.nets = get_nets(self.config, models)
-        tau = self.config.tau_occ if self.config.tau_occ is not None else float(getattr(self.nets, "tau_occ", 0.05))
-        self.tau_occ = tau
-        self._logit_tau = math.log(tau / (1.0 - tau))
-        self._thr_q = quantized_threshold(self._logit_tau)
+        self._query_lock = threading.Lock()
+        self.set_tau_occ(self.config.tau_occ if self.config.tau_occ is not None
+                         else float(getattr(self.nets, "tau_occ", 0.05)))
         self._T_net_map = np.ascontiguousarray(self.config.network_from_map, np.float64)
         self._T_map_net = np.ascontiguousarray(self.config.map_from_network, np.float64)
         self._origin = np.asarray(self.config.lattice_origin_net_m, np.float64)
         self._spacing = self.config.query_spacing_m
         self._n = self.config.queries_per_axis
         self.map = NeuralMap(self._n, band_nodes=boundary.band_nodes(self.config))
-        self._query_lock = threading.Lock()
         self._write_lock = threading.RLock()
         self._frames = 0
         self._points = 0
@@ -283,6 +281,16 @@ class Edge:
         with self._query_lock:
             return qry.occupancy_batch(self.map.query_arrays(), pn, self._origin, self._spacing, self._n,
                                        self._thr_q)
+
+    def set_tau_occ(self, tau_occ: float) -> None:
+        """Occupancy threshold of queries and the mesh: a node is occupied where P_occ >= tau_occ
+        (0 < tau_occ < 1). The decoded logits are kept, so the change is immediate and exact."""
+        tau = float(tau_occ)
+        if not 0.0 < tau < 1.0:
+            raise ValueError(f"tau_occ must lie in (0, 1), got {tau_occ!r}")
+        logit = math.log(tau / (1.0 - tau))
+        with self._query_lock:
+            self.tau_occ, self._logit_tau, self._thr_q = tau, logit, quantized_threshold(logit)
 
     def is_free(self, segment: np.ndarray, radius: float = 0.0, unknown_is_free: bool = False) -> bool:
         """True iff every point within `radius` m of segment [2,3] (map frame) is known free.

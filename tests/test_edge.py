@@ -199,6 +199,36 @@ def test_save_load_round_trip_and_corrupt_file(edge, nets, sim, tmp_path):
     assert p.read_bytes() == bytes(raw)
 
 
+def test_set_tau_occ_equals_a_map_built_at_that_threshold(edge, nets, sim, tmp_path):
+    """Changing tau_occ on a live map gives the states, is_free answers and mesh of a map that was
+    built with that tau_occ from the start (the logits do not depend on it)."""
+    _, intr, frames = sim
+    pts = _probe_points(sim, 3000, seed=5)
+    p, st = edge.occupancy(pts)
+    tau = float(np.median(p[st != UNKNOWN]))  # splits the decoded nodes, unlike the default
+    ref = _edge(nets, frames, intr, tau_occ=tau)
+    rng = np.random.default_rng(3)
+    segs = np.stack([pts[:300], pts[:300] + rng.normal(size=(300, 3))], 1)
+    old = edge.tau_occ
+    try:
+        edge.set_tau_occ(tau)
+        assert edge.tau_occ == tau == ref.tau_occ
+        assert np.array_equal(edge.occupancy(pts)[1], ref.occupancy(pts)[1])
+        assert not np.array_equal(edge.occupancy(pts)[1], st)
+        for r in (0.0, 0.3):
+            assert np.array_equal(edge.is_free_batch(segs, r), ref.is_free_batch(segs, r))
+        edge.export_mesh(tmp_path / "a.ply")
+        ref.export_mesh(tmp_path / "b.ply")
+        assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+        for bad in (0.0, 1.0, float("nan"), -0.2):
+            with pytest.raises(ValueError, match="tau_occ"):
+                edge.set_tau_occ(bad)
+        assert edge.tau_occ == tau
+    finally:
+        edge.set_tau_occ(old)
+    assert np.array_equal(edge.occupancy(pts)[1], st)
+
+
 def test_export_mesh(edge, tmp_path):
     from nbx_edge.sim.ply import read_ply
 

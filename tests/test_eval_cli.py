@@ -65,3 +65,21 @@ def test_redwood_tsdf_and_reference_cache(tmp_path, redwood_dir):
 def test_bad_input_is_named(tmp_path, args, message):
     r = nbx_edge(*args, "--out", tmp_path / "o")
     assert r.returncode == 2 and message in r.stderr
+
+
+def test_tau_sweep_scores_one_map_at_each_threshold(tmp_path, random_models_dir):
+    """--tau-occ 0.3,0.7 scores the same nbx map at both thresholds; the 0.7 row equals a run at 0.7 alone."""
+    from nbx_edge.eval.harness import EvalConfig, run_eval
+
+    common = dict(sim_seed=0, n_frames=4, noise_m=(0.0,), methods=("tsdf4", "nbx"), n_samples=20000, n_segments=100,
+                  progress=False, method_options={"models_dir": str(random_models_dir),
+                                                  "edge_overrides": {"inference_threads": 1}})
+    rows = run_eval(EvalConfig(out_dir=str(tmp_path / "sweep"), tau_occ=(0.3, 0.7), **common))
+    assert [(r["method"], r["tau_occ"]) for r in rows] == [("tsdf4", None), ("nbx@0.3", 0.3), ("nbx@0.7", 0.7)]
+    assert rows[1]["seconds_per_frame"] == rows[2]["seconds_per_frame"]  # one map, integrated once
+    assert rows[1]["mesh_faces"] != rows[2]["mesh_faces"]
+    one = run_eval(EvalConfig(out_dir=str(tmp_path / "one"), tau_occ=(0.7,), **common))
+    assert [(r["method"], r["tau_occ"]) for r in one] == [("tsdf4", None), ("nbx", 0.7)]
+    keys = ("recall", "accuracy_m", "false_free_rate", "false_blocked_rate", "mesh_faces", "safety_by_radius")
+    assert {k: one[1][k] for k in keys} == {k: rows[2][k] for k in keys}
+    assert "nbx-edge (1 m), tau 0.3" in (tmp_path / "sweep" / "table.md").read_text()

@@ -36,6 +36,7 @@ class EvalConfig:
     n_samples: int = 500_000             # surface samples per mesh (GT and each method)
     n_segments: int = 2000               # planner segments per radius
     radii_m: tuple = (0.0, 0.2, 0.4)
+    tau_occ: tuple = ()                  # nbx occupancy thresholds scored on each map (): the models' own
     reference_voxel_m: float = 0.01      # Redwood reference TSDF
     progress: bool = True
     method_options: dict = field(default_factory=dict)  # nbx_edge.eval.methods.MethodOptions fields
@@ -43,6 +44,8 @@ class EvalConfig:
     def __post_init__(self):
         if (self.data_dir is None) == (self.sim_seed is None):
             raise ValueError("give exactly one of --data DIR or --sim SEED")
+        if any(not 0.0 < t < 1.0 for t in self.tau_occ):
+            raise ValueError(f"tau_occ values must lie in (0, 1), got {list(self.tau_occ)}")
         if any(s < 0 for s in self.noise_m) or not self.noise_m:
             raise ValueError(f"noise levels must be a non-empty list of values >= 0 m, got {self.noise_m}")
         from nbx_edge.eval.methods import METHODS
@@ -80,9 +83,8 @@ def run_eval(config: EvalConfig) -> list[dict]:
     from nbx_edge.eval import report
     from nbx_edge.eval.ground_truth import GroundTruthConfig, build_ground_truth
     from nbx_edge.eval.methods import LABELS, MethodOptions, get_method
-    from nbx_edge.eval.metrics import sample_surface, surface_metrics
     from nbx_edge.eval.noise import perturb_poses
-    from nbx_edge.eval.safety import SafetyConfig, make_segments, safety_rates
+    from nbx_edge.eval.safety import SafetyConfig, make_segments
 
     options = MethodOptions(**config.method_options)
     out = Path(config.out_dir)
@@ -115,23 +117,21 @@ def run_eval(config: EvalConfig) -> list[dict]:
         for name in config.methods:
             method = get_method(name, seq, options)
             spf = run_map(method, seq, poses, config.progress, f"{name} sigma_T={sigma:g}")
-            V, F = method.mesh()
-            pred_points, _ = sample_surface(V, F, config.n_samples, seed=config.noise_seed + 1)
-            row = {"method": name, "label": LABELS[name], "sigma_t": float(sigma), "yaw_deg": config.yaw_noise_deg,
-                   **surface_metrics((V, F), pred_points, gt.mesh, gt.points, gt.is_floor)}
-            safety, optimistic = (safety_rates({r: method.is_free_batch(s, r, unknown_is_free=u)
-                                                for r, s in segments.items()}, clearance)
-                                  if method.is_free_batch(segments[next(iter(segments))][:1], 0.0) is not None
-                                  else _NO_SAFETY for u in (False, True))
-            row.update(false_free_rate=safety["false_free_rate"], false_blocked_rate=safety["false_blocked_rate"],
-                       false_free_rate_unknown_free=optimistic["false_free_rate"],
-                       false_blocked_rate_unknown_free=optimistic["false_blocked_rate"],
-                       safety_by_radius=safety["by_radius"], seconds_per_frame=spf, mesh_faces=int(len(F)),
-                       stats=method.stats())
-            rows.append(row)
-            del method
-            report.write_results(out, meta, rows)
-            log(_summary(row))
+            edge = getattr(method, "edge", None)  # nbx methods: one map, scored at every tau_occ asked
+            for tau in (config.tau_occ or (None,)) if edge is not None else (None,):
+                if tau is not None:
+                    edge.set_tau_occ(tau)
+                sweep = len(config.tau_occ) > 1 and edge is not None
+                row = {"method": f"{name}@{tau:g}" if sweep else name,
+                       "label": f"{LABELS[name]}, tau {tau:g}" if sweep else LABELS[name],
+                       "sigma_t": float(sigma), "yaw_deg": config.yaw_noise_deg,
+                       "tau_occ": None if edge is None else edge.tau_occ,
+                       **_score(method, gt, segments, clearance, config), "seconds_per_frame": spf,
+                       "stats": method.stats()}
+                rows.append(row)
+                report.write_results(out, meta, rows)
+                log(_summary(row))
+            del method, edge
     report.write_report(out, meta, rows)
     return rows
 
@@ -139,9 +139,28 @@ def run_eval(config: EvalConfig) -> list[dict]:
 _NO_SAFETY = {"false_free_rate": None, "false_blocked_rate": None, "by_radius": {}}
 
 
+def _score(method, gt, segments: dict, clearance: dict, config: EvalConfig) -> dict:
+    """Surface metrics of the method's mesh and planner safety of its is_free_batch (as it is now)."""
+    from nbx_edge.eval.metrics import sample_surface, surface_metrics
+    from nbx_edge.eval.safety import safety_rates
+
+    V, F = method.mesh()
+    pred_points, _ = sample_surface(V, F, config.n_samples, seed=config.noise_seed + 1)
+    row = surface_metrics((V, F), pred_points, gt.mesh, gt.points, gt.is_floor)
+    safety, optimistic = (safety_rates({r: method.is_free_batch(s, r, unknown_is_free=u)
+                                        for r, s in segments.items()}, clearance)
+                          if method.is_free_batch(segments[next(iter(segments))][:1], 0.0) is not None
+                          else _NO_SAFETY for u in (False, True))
+    row.update(false_free_rate=safety["false_free_rate"], false_blocked_rate=safety["false_blocked_rate"],
+               false_free_rate_unknown_free=optimistic["false_free_rate"],
+               false_blocked_rate_unknown_free=optimistic["false_blocked_rate"],
+               safety_by_radius=safety["by_radius"], mesh_faces=int(len(F)))
+    return row
+
+
 def _summary(row: dict) -> str:
     f = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
-    return (f"{row['method']:6s} sigma_T={row['sigma_t']:.3f}  acc {f(row['accuracy_m'])}  comp "
+    return (f"{row['method']:8s} sigma_T={row['sigma_t']:.3f}  acc {f(row['accuracy_m'])}  comp "
             f"{f(row['completeness_m'])}  recall {f(row['recall'])}  recall* {f(row['recall_no_floor'])}  "
             f"false-free {f(row['false_free_rate'])}  false-blocked {f(row['false_blocked_rate'])}  "
             f"{row['seconds_per_frame']:.3f} s/frame")
