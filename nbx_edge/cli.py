@@ -174,6 +174,10 @@ def eval_cmd(
     yaw_noise: float = typer.Option(0.0, "--yaw-noise-deg", help="extra yaw noise sigma (deg), all sigma_T"),
     noise_all_axes: bool = typer.Option(False, "--noise-all-axes", help="translation noise on x, y and z"),
     input_fraction: float = typer.Option(0.05, "--input-fraction", help="nbx input sampling (paper Table 3)"),
+    update_threshold: float = typer.Option(None, "--update-threshold", help="nbx: a voxel is encoded when its input "
+                                           "volume holds more than this fraction of the frame's input points "
+                                           "(default: the configuration's, 0.05; the paper's Table 1 used 0.01 with "
+                                           "--input-fraction 0.1)"),
     queries: int = typer.Option(None, "--queries", help="nbx occupancy nodes per voxel axis (default 25; 13 at 0.5 m)"),
     decode_every_frame: bool = typer.Option(False, "--decode-every-frame", help="nbx decodes every frame (onboard)"),
     precision: str = typer.Option("int8", "--precision", help="nbx model precision: int8 | fp32"),
@@ -196,7 +200,9 @@ def eval_cmd(
             noise_seed=seed, n_samples=samples, n_segments=segments, reference_voxel_m=reference_voxel,
             progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
                                                 "model_precision": precision, "decode_every_frame": decode_every_frame,
-                                                "queries_per_axis": queries},
+                                                "queries_per_axis": queries,
+                                                "edge_overrides": {} if update_threshold is None
+                                                else {"voxel_update_threshold": update_threshold}},
             tau_occ=tuple(float(t) for t in tau_occ.split(",")) if tau_occ else ())
         run_eval(config)
     except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError

@@ -365,3 +365,35 @@ def test_folder_without_a_precision_names_what_it_has(random_models_dir, tmp_pat
     with pytest.raises(rt.ModelError, match=r"no 'int8' graphs in this folder \(it has \['fp32'\]\)"):
         rt.Nets.load(d, "int8")
     assert rt.Nets.load(d, "fp32", verify=False).precision == "fp32"
+
+
+def test_int8_fusion_keeps_a_trained_nets_residual(tmp_path):
+    """A trained fusion net is its identity start (centre tap = I) plus small learned weights. Quantizing
+    W itself rounds those to 0 (the INT8 net was the identity); the residual form keeps them."""
+    import onnxruntime as ort
+
+    from tools.export.onnx_graphs import FusionResidualGraph
+    from tools.export.to_onnx import _export_fp32, _quantize_one
+    from tools.train.train_fusion import identity_fusion
+
+    torch.manual_seed(0)
+    fusion = identity_fusion()
+    with torch.no_grad():  # learned weights well below the INT8 step of the centre 1s (1/127)
+        for conv in (fusion.conv3d0, fusion.conv3d1):
+            conv.weight.add_(torch.randn_like(conv.weight) * 2e-4)
+            conv.bias.add_(torch.randn_like(conv.bias) * 1e-2)
+    (enc, dec) = nt.random_backbone(0)
+    rng = np.random.default_rng(0)
+    lat = [np.maximum(rng.normal(0.3, 0.5, (1, 128, 6, 6, 6)), 0).astype(np.float32) for _ in range(9)]
+    x = lat[-1]
+    with torch.no_grad():
+        want = fusion(torch.from_numpy(x)).numpy()
+        assert np.allclose(FusionResidualGraph(fusion)(torch.from_numpy(x)).numpy(), want, atol=1e-5)
+    residual = want - x
+    _export_fp32(enc, dec, fusion, tmp_path, exact_norm=False, only=["fusion"])
+    _quantize_one(tmp_path / "fusion.onnx", tmp_path / "fusion.int8.onnx", "fusion",
+                  [{"latent_mean": v} for v in lat[:-1]], progress=False)
+    got = ort.InferenceSession(str(tmp_path / "fusion.int8.onnx"),
+                               providers=["CPUExecutionProvider"]).run(None, {"latent_mean": x})[0]
+    err = np.abs((got - x) - residual).mean() / np.abs(residual).mean()
+    assert err < 0.1, f"INT8 fusion loses the residual: relative error {err:.3f}"

@@ -334,9 +334,38 @@ class DecoderMLPGraph(nn.Module):
         return self.fc_out(torch.relu(net)).squeeze(-1)
 
 
+class FusionResidualGraph(nn.Module):
+    """The fusion net as identity + residual, the form its INT8 graph is quantized from:
+    conv(x; W) = x + conv(x; W - D), D the centre-tap identity (exact for any W: 128 -> 128, pad 1).
+
+    A trained fusion net stays close to its identity start (centre tap = I), so per-channel INT8 of W
+    keeps the 1s and rounds the learned off-centre weights to 0: the quantized net was the identity
+    (Redwood: the same recall as no fusion at all). Quantizing W - D keeps them, and the identity path
+    (the Add) stays exact fp32."""
+
+    def __init__(self, fusion: nt.FusionNet):
+        super().__init__()
+        self.conv0, self.conv1 = (_minus_centre_identity(c) for c in (fusion.conv3d0, fusion.conv3d1))
+
+    def forward(self, latent_mean):
+        h = torch.relu(latent_mean + self.conv0(latent_mean))
+        return h + self.conv1(h)
+
+
+def _minus_centre_identity(conv: nn.Conv3d) -> nn.Conv3d:
+    out = nn.Conv3d(conv.in_channels, conv.out_channels, 3, padding=1)
+    assert conv.in_channels == conv.out_channels and conv.kernel_size == (3, 3, 3) and conv.padding == (1, 1, 1)
+    with torch.no_grad():
+        out.weight.copy_(conv.weight)
+        out.weight[:, :, 1, 1, 1] -= torch.eye(conv.in_channels, dtype=conv.weight.dtype)
+        out.bias.copy_(conv.bias)
+    return out
+
+
 def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, exact_norm: bool = True):
     """name -> (module, example inputs, input names, output names, dynamic axes). exact_norm=False: the
-    cheaper GroupNorm forms, for the fp32 graphs that are INT8-quantized (not shipped as fp32)."""
+    cheaper GroupNorm forms and the residual fusion, for the fp32 graphs that are INT8-quantized (not
+    shipped as fp32)."""
     g = torch.Generator().manual_seed(0)
     n, b, k = 64, 2, 100
     lat = torch.randn(b, *nt.LATENT_SHAPE, generator=g)
@@ -356,7 +385,8 @@ def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, 
         "encoder": (EncoderLowResGraph(encoder, exact_norm),
                     (torch.randn(b, nt.C_DIM, nt.GRID // 2, nt.GRID // 2, nt.GRID // 2, generator=g).relu(),),
                     ["pooled"], ["latents"], {"pooled": {0: "b"}, "latents": {0: "b"}}),
-        "fusion": (fusion, (lat,), ["latent_mean"], ["latents"], {"latent_mean": {0: "b"}, "latents": {0: "b"}}),
+        "fusion": (fusion if exact_norm else FusionResidualGraph(fusion), (lat,), ["latent_mean"], ["latents"],
+                   {"latent_mean": {0: "b"}, "latents": {0: "b"}}),
         "decoder": (DecoderVolumeGraph(decoder, exact_norm), (lat,), ["latents"], ["volume"],
                     {"latents": {0: "b"}, "volume": {0: "b"}}),
         "decoder_pos": (DecoderPosGraph(decoder), (torch.rand(k, 3, generator=g),), ["points"], ["axis_terms"],

@@ -201,6 +201,24 @@ def _late_dequantize(graph) -> int:
             return moved
 
 
+def _exact_skip_inputs(graph) -> int:
+    """Each Add that reads a tensor through a QuantizeLinear -> DequantizeLinear pair reads the fp32
+    tensor itself, unless a Conv made it: the identity paths of the residual fusion
+    (FusionResidualGraph) stay exact, the convolutions keep quantized inputs and outputs (QLinearConv).
+    Returns the number of inputs rewired."""
+    producer = {o: n for n in graph.node for o in n.output}
+    changed = 0
+    for add in (n for n in graph.node if n.op_type == "Add"):
+        for j, name in enumerate(add.input):
+            dq = producer.get(name)
+            q = producer.get(dq.input[0]) if dq is not None and dq.op_type == "DequantizeLinear" else None
+            src = producer.get(q.input[0]) if q is not None and q.op_type == "QuantizeLinear" else None
+            if q is not None and q.op_type == "QuantizeLinear" and (src is None or src.op_type != "Conv"):
+                add.input[j] = q.input[0]
+                changed += 1
+    return changed
+
+
 def _norm_on_codes(graph) -> int:
     """Feed each ChannelLastGroupNorm that reads a dequantized tensor the uint8 codes instead (a Cast):
     GroupNorm is invariant to x = s (q - zp) but for its eps, which becomes eps / s^2 (the norm's
@@ -344,7 +362,8 @@ def _quantize_one(src: Path, dst: Path, g: str, feeds: list, progress: bool) -> 
                         extra_options={"WeightSymmetric": True, "CalibPercentile": CALIB_PERCENTILE,
                                        "CalibTempDir": tmp})
     model = onnx.load(str(dst))
-    if pool_before_dequantize(model.graph) + _late_dequantize(model.graph) + _norm_on_codes(model.graph):
+    skips = _exact_skip_inputs(model.graph) if g == "fusion" else 0
+    if skips + pool_before_dequantize(model.graph) + _late_dequantize(model.graph) + _norm_on_codes(model.graph):
         onnx.checker.check_model(model)
         onnx.save(model, str(dst))
 
@@ -434,7 +453,9 @@ def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, 
                                       "int8 symmetric per channel", "ops": QUANT_OPS,
                                       "calibration": f"Percentile {CALIB_PERCENTILE}, one crop per batch",
                                       "rewrites": "MaxPool on the uint8 tensor before DequantizeLinear + Relu "
-                                                  "(pool_before_dequantize: same values)"},
+                                                  "(pool_before_dequantize: same values); fusion quantized as "
+                                                  "identity + residual convs, identity path fp32 "
+                                                  "(FusionResidualGraph)"},
                      "calibration": {"source": desc, "n_frames": len(cal), "n_crops": sum(len(f.crop_lo) for f in cal)},
                      "agreement": int8_agreement(fp32, q8, held_out, tau_occ)}
     return _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
