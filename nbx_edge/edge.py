@@ -394,6 +394,11 @@ class Edge:
         if not isinstance(meta.get("config"), dict):
             raise mapfile.MapFileError(f"{path}: not a map written by Edge.save (no config in its meta)")
         edge = cls(EdgeConfig.from_dict(meta["config"]), models=models)
+        if "tau_occ" in meta:  # the threshold that went with the saved logits (set_tau_occ included)
+            try:
+                edge.set_tau_occ(meta["tau_occ"])
+            except (TypeError, ValueError) as e:
+                raise mapfile.MapFileError(f"{path}: bad tau_occ in its meta ({e})") from None
         edge._restore(arrays)
         edge._frames = int(meta.get("frames", 0))
         edge._points = int(meta.get("points", 0))

@@ -220,6 +220,8 @@ def test_set_tau_occ_equals_a_map_built_at_that_threshold(edge, nets, sim, tmp_p
         edge.export_mesh(tmp_path / "a.ply")
         ref.export_mesh(tmp_path / "b.ply")
         assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+        edge.save(tmp_path / "m.nbx")  # the threshold travels with the map
+        assert Edge.load(tmp_path / "m.nbx", models=nets).tau_occ == tau
         for bad in (0.0, 1.0, float("nan"), -0.2):
             with pytest.raises(ValueError, match="tau_occ"):
                 edge.set_tau_occ(bad)
