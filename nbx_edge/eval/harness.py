@@ -5,6 +5,8 @@ those frames and poses into a fresh map; then its mesh is scored against the gro
 `is_free_batch` against the GT clearances of the planner segments (built once per sequence from
 clean poses). seconds_per_frame = (all integrate calls + the final flush) / frames, wall clock, on
 this machine (for the TSDF the finish step builds its query grid). Rows are appended to OUT/results.json as they finish (a partial run keeps its rows).
+With several tau_occ values an nbx map is integrated once and scored at each (Edge.set_tau_occ: exact,
+the decoded logits do not depend on it); its rows are named nbx@TAU.
 """
 
 from __future__ import annotations
