@@ -9,7 +9,8 @@ Threading: one thread integrates (``integrate``/``integrate_points``/``flush``/`
 on a writer lock); any number of threads may query (``occupancy``/``is_free``/``is_free_batch``/
 ``ray_ranges``) at any time. Encoding and decoding run outside the query lock (onnxruntime and the
 numba kernels release the GIL); each frame's result is published under a short lock, so queries
-never wait for a frame and always see the last complete state.
+never wait for a frame and always see the last complete state. ``set_tau_occ`` may be called from
+any thread (it swaps the threshold under the query lock).
 """
 
 from __future__ import annotations
@@ -290,7 +291,12 @@ class Edge:
             raise ValueError(f"tau_occ must lie in (0, 1), got {tau_occ!r}")
         logit = math.log(tau / (1.0 - tau))
         with self._query_lock:
-            self.tau_occ, self._logit_tau, self._thr_q = tau, logit, quantized_threshold(logit)
+            self._tau_occ, self._logit_tau, self._thr_q = tau, logit, quantized_threshold(logit)
+
+    @property
+    def tau_occ(self) -> float:
+        """The occupancy threshold (probability) of queries and the mesh; change it with set_tau_occ."""
+        return self._tau_occ
 
     def is_free(self, segment: np.ndarray, radius: float = 0.0, unknown_is_free: bool = False) -> bool:
         """True iff every point within `radius` m of segment [2,3] (map frame) is known free.
@@ -380,14 +386,16 @@ class Edge:
 
         with self._write_lock:
             with self._query_lock:
-                arrays = self._snapshot()
+                arrays, tau = self._snapshot(), self._tau_occ
             meta = {"config": self.config.to_dict(), "frames": self._frames, "points": self._points,
-                    "tau_occ": self.tau_occ}
+                    "tau_occ": tau}
             mapfile.save(path, meta, arrays)
 
     @classmethod
     def load(cls, path, models=None) -> "Edge":
-        """Load a map written by save(); a corrupt or foreign file raises mapfile.MapFileError."""
+        """Load a map written by save(); a corrupt or foreign file raises mapfile.MapFileError. The map
+        keeps the tau_occ it was saved with (the threshold that went with its decoded logits), also
+        when loaded with other models."""
         from nbx_edge import mapfile
 
         meta, arrays = mapfile.load(path)
@@ -454,8 +462,8 @@ class Edge:
         from nbx_edge import mesh
 
         with self._query_lock:
-            arrays = self._snapshot()
-        return mesh.export_mesh(path, arrays, self.config, self._logit_tau)
+            arrays, logit_tau = self._snapshot(), self._logit_tau
+        return mesh.export_mesh(path, arrays, self.config, logit_tau)
 
     def stats(self) -> dict:
         """Counters, memory and mean per-stage times (ms) since construction."""

@@ -205,7 +205,7 @@ def test_set_tau_occ_equals_a_map_built_at_that_threshold(edge, nets, sim, tmp_p
     _, intr, frames = sim
     pts = _probe_points(sim, 3000, seed=5)
     p, st = edge.occupancy(pts)
-    tau = float(np.median(p[st != UNKNOWN]))  # splits the decoded nodes, unlike the default
+    tau = float(np.median(p[(st != UNKNOWN) & (p > 0)]))  # splits the decoded nodes, unlike the default
     ref = _edge(nets, frames, intr, tau_occ=tau)
     rng = np.random.default_rng(3)
     segs = np.stack([pts[:300], pts[:300] + rng.normal(size=(300, 3))], 1)
@@ -222,6 +222,15 @@ def test_set_tau_occ_equals_a_map_built_at_that_threshold(edge, nets, sim, tmp_p
         assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
         edge.save(tmp_path / "m.nbx")  # the threshold travels with the map
         assert Edge.load(tmp_path / "m.nbx", models=nets).tau_occ == tau
+        from nbx_edge import mapfile
+
+        meta, arrays = mapfile.load(tmp_path / "m.nbx")
+        for bad in (1.5, None):
+            mapfile.save(tmp_path / "bad.nbx", {**meta, "tau_occ": bad}, arrays)
+            with pytest.raises(MapFileError, match="bad tau_occ"):
+                Edge.load(tmp_path / "bad.nbx", models=nets)
+        with pytest.raises(AttributeError):
+            edge.tau_occ = 0.5  # read-only: set_tau_occ keeps the quantized threshold in step
         for bad in (0.0, 1.0, float("nan"), -0.2):
             with pytest.raises(ValueError, match="tau_occ"):
                 edge.set_tau_occ(bad)

@@ -83,4 +83,6 @@ def test_tau_sweep_scores_one_map_at_each_threshold(tmp_path, random_models_dir)
     assert [(r["method"], r["tau_occ"]) for r in one] == [("tsdf4", None), ("nbx", 0.7)]
     keys = ("recall", "accuracy_m", "false_free_rate", "false_blocked_rate", "mesh_faces", "safety_by_radius")
     assert {k: one[1][k] for k in keys} == {k: rows[2][k] for k in keys}
-    assert "nbx-edge (1 m), tau 0.3" in (tmp_path / "sweep" / "table.md").read_text()
+    table = (tmp_path / "sweep" / "table.md").read_text()
+    for tau in (0.3, 0.7):  # one paired section per threshold, each against the TSDF
+        assert f"## Left: TSDF (0.04 m). Right: nbx-edge (1 m), tau {tau}." in table

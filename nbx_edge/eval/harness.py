@@ -120,11 +120,12 @@ def run_eval(config: EvalConfig) -> list[dict]:
             method = get_method(name, seq, options)
             spf = run_map(method, seq, poses, config.progress, f"{name} sigma_T={sigma:g}")
             edge = getattr(method, "edge", None)  # nbx methods: one map, scored at every tau_occ asked
-            for tau in (config.tau_occ or (None,)) if edge is not None else (None,):
+            taus = (config.tau_occ or (None,)) if edge is not None else (None,)
+            sweep = len(taus) > 1
+            for tau in taus:
                 if tau is not None:
                     edge.set_tau_occ(tau)
-                sweep = len(config.tau_occ) > 1 and edge is not None
-                row = {"method": f"{name}@{tau:g}" if sweep else name,
+                row = {"method": f"{name}@{tau:g}" if sweep else name, "base_method": name,
                        "label": f"{LABELS[name]}, tau {tau:g}" if sweep else LABELS[name],
                        "sigma_t": float(sigma), "yaw_deg": config.yaw_noise_deg,
                        "tau_occ": None if edge is None else edge.tau_occ,
@@ -162,7 +163,7 @@ def _score(method, gt, segments: dict, clearance: dict, config: EvalConfig) -> d
 
 def _summary(row: dict) -> str:
     f = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
-    return (f"{row['method']:8s} sigma_T={row['sigma_t']:.3f}  acc {f(row['accuracy_m'])}  comp "
+    return (f"{row['method']:10s} sigma_T={row['sigma_t']:.3f}  acc {f(row['accuracy_m'])}  comp "
             f"{f(row['completeness_m'])}  recall {f(row['recall'])}  recall* {f(row['recall_no_floor'])}  "
             f"false-free {f(row['false_free_rate'])}  false-blocked {f(row['false_blocked_rate'])}  "
             f"{row['seconds_per_frame']:.3f} s/frame")

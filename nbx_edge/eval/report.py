@@ -43,7 +43,9 @@ def _better(a, b, lower: bool) -> tuple[bool, bool]:
 
 
 def table_markdown(meta: dict, rows: list[dict]) -> str:
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    """Paired sections (one per nbx threshold of a --tau-occ sweep), all rows, safety by radius."""
+    base = {r["method"]: r.get("base_method", r["method"]) for r in rows}
+    methods = list(dict.fromkeys(base.values()))
     by = {(r["method"], r["sigma_t"]): r for r in rows}
     sigmas = sorted({r["sigma_t"] for r in rows})
     label = {r["method"]: r["label"] for r in rows}
@@ -53,7 +55,11 @@ def table_markdown(meta: dict, rows: list[dict]) -> str:
              f"{'xyz'[meta['up_axis']]}). Ground truth: {meta['ground_truth']}. Recall at 0.05 m; "
              "Recall*: floor excluded. False-free / false-blocked: planner segments, radii pooled, "
              "unknown = blocked. Bold: the better of the pair.", ""]
-    for a, b in _pairs(methods):
+    sections = []
+    for a, b in _pairs(methods):  # a sweep's rows pair threshold by threshold (or all with one TSDF)
+        left, right = ([m for m in base if base[m] == x] for x in (a, b))
+        sections += list(zip(left, right)) if len(left) == len(right) else [(left[0], r) for r in right]
+    for a, b in sections:
         lines += [f"## Left: {label[a]}. Right: {label[b]}.", "",
                   "| sigma_T (m) | " + " | ".join(f"{h} L | {h} R" for _, h, _ in COLUMNS) + " | s/frame L | s/frame R |",
                   "|---" * (2 * len(COLUMNS) + 3) + "|"]

@@ -24,7 +24,8 @@ maths, checked against the golden vectors): the pos-enc is applied as sin/cos ha
 (no 60-column concat), GroupNorm is two-pass with staged means in the fp32 graphs (ORT's long float32
 reductions are off by 1e-3; the INT8 graphs are quantized from cheaper one-shot forms), and the
 decoder runs channel-last, each stage's nearest-upsample + GN + conv as one sub-pixel conv at the low
-resolution (SubPixelUpConv).
+resolution (SubPixelUpConv). The INT8 fusion is quantized from identity + residual convolutions
+(FusionResidualGraph), so that INT8 keeps a trained near-identity net's small weights.
 The decoder is split at the feature volume so that the runtime samples it its own way, and its MLP
 at the position term: fc_p(PE(p)) is a sum of one term per axis (PE is per axis, fc_p linear), so
 for a voxel's n^3 query grid the runtime evaluates decoder_pos on the 3 n axis values only. The MLP's additions are GEMMs' C inputs, its
@@ -353,8 +354,9 @@ class FusionResidualGraph(nn.Module):
 
 
 def _minus_centre_identity(conv: nn.Conv3d) -> nn.Conv3d:
+    assert conv.in_channels == conv.out_channels and conv.kernel_size == (3, 3, 3) and conv.padding == (1, 1, 1) \
+        and conv.stride == (1, 1, 1) and conv.dilation == (1, 1, 1) and conv.groups == 1
     out = nn.Conv3d(conv.in_channels, conv.out_channels, 3, padding=1)
-    assert conv.in_channels == conv.out_channels and conv.kernel_size == (3, 3, 3) and conv.padding == (1, 1, 1)
     with torch.no_grad():
         out.weight.copy_(conv.weight)
         out.weight[:, :, 1, 1, 1] -= torch.eye(conv.in_channels, dtype=conv.weight.dtype)

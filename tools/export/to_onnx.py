@@ -47,8 +47,8 @@ def _files(precision: str) -> dict[str, str]:
 
 
 def _export_fp32(encoder, decoder, fusion, out_dir: Path, exact_norm: bool = True, only=None) -> None:
-    """`<graph>.onnx` for each graph (or those in `only`); exact_norm=False: the cheaper GroupNorm
-    forms that the INT8 graphs are quantized from."""
+    """`<graph>.onnx` for each graph (or those in `only`); exact_norm=False: the forms that the INT8
+    graphs are quantized from (cheaper GroupNorms, the fusion as identity + residual)."""
     import onnx
     import torch
 
@@ -339,7 +339,7 @@ def _quiet_root_logger():
 
 
 def _quantize(nets_torch: tuple, out_dir: Path, feeds: dict, progress: bool) -> None:
-    """`<graph>.int8.onnx` for the graphs with QUANT_OPS, quantized from their cheap-GroupNorm fp32 form."""
+    """`<graph>.int8.onnx` for the graphs with QUANT_OPS, quantized from their exact_norm=False fp32 form."""
     import onnxruntime as ort
 
     ort.set_default_logger_severity(3)     # quiet the calibration sessions' warnings
