@@ -9,7 +9,8 @@ frame is integrated once on a throw-away map (numba compilation, session warm-up
 Figures: encode_fps = frames / (sampling + binning + allocation + encoder time); decode_voxels_per_s
 = voxels decoded / (fusion + decoder time); overall_fps = frames / wall time of integrate();
 is_free_us_p50/p99 over single is_free calls (1 m segments, radius 0.3 m, random in the mapped
-box, from Python); per-stage mean ms per frame. The machine load (os.getloadavg) is recorded,
+box, from Python; nearly all are blocked), is_free_true_us_p50/p99 over known-free ones (every node
+checked); per-stage mean ms per frame. The machine load (os.getloadavg) is recorded,
 as is an fp32 baseline on the same frames in the same run when int8 is benchmarked, and the
 process CPU time per frame (overall_fps_upper_estimate_unloaded = cpu_count / CPU s per frame: an
 upper-bound estimate of the unloaded figure, not a measurement).
@@ -138,6 +139,7 @@ def _query_figures(edge, n: int = 2000, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     _, st = edge.occupancy(pts)
     t_occ = time.perf_counter() - t0
+    free_lat = _free_segment_latencies(edge, pts[st == 1], rng, n)
     ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
     dirs = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], 1)
     t0 = time.perf_counter()
@@ -151,7 +153,28 @@ def _query_figures(edge, n: int = 2000, seed: int = 0) -> dict:
         "occupancy_state_fractions": {name: float(np.mean(st == code)) for code, name in
                                       ((0, "unknown"), (1, "free"), (2, "occupied"))},
         "ray_ranges_72_rays_10m_ms": t_rays * 1e3,
+        # random segments in the mapped box are nearly all blocked (an early exit); these answer True
+        "is_free_true_segments": int(free_lat.size),
+        "is_free_true_us_p50": float(np.percentile(free_lat, 50)) if free_lat.size else None,
+        "is_free_true_us_p99": float(np.percentile(free_lat, 99)) if free_lat.size else None,
     }
+
+
+def _free_segment_latencies(edge, free_points, rng, n: int) -> np.ndarray:
+    """Single is_free latencies (us) of up to n 1 m segments (radius 0.3 m) that are known free: every
+    node is checked, the slowest answer. Candidates start at known-free points [K,3] (map frame)."""
+    if not len(free_points):
+        return np.zeros(0)
+    a = free_points[rng.integers(0, len(free_points), 10 * n)]
+    d = rng.normal(size=a.shape)
+    segs = np.stack([a, a + d / np.linalg.norm(d, axis=1, keepdims=True)], 1)
+    segs = segs[edge.is_free_batch(segs, radius=0.3)][:n]
+    lat = np.empty(len(segs))
+    for i, s in enumerate(segs):
+        t0 = time.perf_counter_ns()
+        edge.is_free(s, radius=0.3)
+        lat[i] = (time.perf_counter_ns() - t0) / 1e3
+    return lat
 
 
 def run_bench(data=None, frames: int = 100, models=None, precision: str = "int8", json_only: bool = False,

@@ -387,3 +387,4 @@ def test_bench_json(sim, random_models_dir, tmp_path, capsys):
               "stage_ms_per_frame"):
         assert out[k] is not None, k
     assert out["frames"] == 2 and out["scalar_equals_batch"] and out["voxels_encoded_per_frame"] > 0
+    assert out["is_free_true_segments"] > 0 and out["is_free_true_us_p99"] >= out["is_free_true_us_p50"] > 0
