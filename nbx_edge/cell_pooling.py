@@ -215,14 +215,6 @@ def _pool_concat(net, row_src, seg_start, out):
     return out
 
 
-def pool_concat(net: np.ndarray, plan: PoolingPlan, first: bool) -> np.ndarray:
-    """The next ResNet block's input [R, 2C]: each row's features and its segment's max. net: [P,C]
-    per unique point when `first` (block 0 ran on plan.points), else [R,C] per row."""
-    src = plan.row_point if first else np.arange(plan.row_point.shape[0], dtype=np.int64)
-    out = np.empty((plan.row_point.shape[0], 2 * net.shape[1]), np.float32)
-    return _pool_concat(np.ascontiguousarray(net, np.float32), src, plan.seg_start, out)
-
-
 @dataclass
 class RowChunk:
     """Rows r0:r1 of a plan, whole segments only: seg_start [S_c+1] the chunk's segment starts
@@ -242,8 +234,9 @@ def row_chunks(plan: PoolingPlan, rows: int) -> list[RowChunk]:
 
 
 def pool_concat_chunk(net: np.ndarray, row_src: np.ndarray, chunk: RowChunk) -> np.ndarray:
-    """`pool_concat` of one chunk: [r1 - r0, 2C] from net rows row_src [r1 - r0] (plan.row_point[r0:r1]
-    on block 0's per-point output, else arange over the chunk's own [r1 - r0, C] rows). nogil."""
+    """The next ResNet block's input for one chunk: [r1 - r0, 2C], each row's features and its
+    segment's max, from net rows row_src [r1 - r0] (plan.row_point[r0:r1] on block 0's per-point
+    output, else arange over the chunk's own [r1 - r0, C] rows). nogil."""
     out = np.empty((chunk.r1 - chunk.r0, 2 * net.shape[1]), np.float32)
     return _pool_concat(np.ascontiguousarray(net, np.float32), row_src, chunk.seg_start, out)
 

@@ -80,13 +80,15 @@ def test_pool_concat_and_mean_grid_against_numpy():
     pts, ci, lo, hi = _boundary_frame()
     plan = cp.pooling_plan(pts, ci, lo, hi)
     net = np.random.default_rng(0).standard_normal((len(plan.points), 32)).astype(np.float32)
-    x = cp.pool_concat(net, plan, first=True)
+    chunks = cp.row_chunks(plan, 97)  # the runtime's chunked path, whole segments per chunk
+    x = np.concatenate([cp.pool_concat_chunk(net, plan.row_point[c.r0:c.r1], c) for c in chunks])
     rows = net[plan.row_point]
     seg = np.repeat(np.arange(len(plan.seg_start) - 1), np.diff(plan.seg_start))
     seg_max = np.full((len(plan.seg_start) - 1, 32), -np.inf, np.float32)
     np.maximum.at(seg_max, seg, rows)
     np.testing.assert_array_equal(x, np.concatenate([rows, seg_max[seg]], axis=1))
-    np.testing.assert_array_equal(cp.pool_concat(x[:, :32], plan, first=False), x)
+    again = [cp.pool_concat_chunk(x[c.r0:c.r1, :32], np.arange(c.r1 - c.r0, dtype=np.int64), c) for c in chunks]
+    np.testing.assert_array_equal(np.concatenate(again), x)
     grid = cp.mean_grid(rows, plan).reshape(len(lo), 32, -1)
     seg_sum = np.zeros((len(plan.seg_start) - 1, 32), np.float64)
     np.add.at(seg_sum, seg, rows)

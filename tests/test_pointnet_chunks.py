@@ -1,6 +1,7 @@
 """The encoder's PointNet over row chunks (Nets._pointnet: 1-thread block sessions per worker, chunks cut
 at segment boundaries, pooling inside the workers) gives exactly the floats of the single-session path
-(whole arrays through each block, `cp.pool_concat` between) and of 2-intra-op-thread sessions."""
+(whole arrays through each block, the plan pooled as one chunk between) and of 2-intra-op-thread
+sessions."""
 
 from __future__ import annotations
 
@@ -34,9 +35,11 @@ def _plans():
 
 
 def _single_session(blocks, plan):
+    whole = cp.RowChunk(0, len(plan.row_point), plan.seg_start)
+    rows = np.arange(len(plan.row_point), dtype=np.int64)
     net = blocks[0].run(None, {"points": plan.points})[0]
     for i, block in enumerate(blocks[1:]):
-        net = block.run(None, {"x": cp.pool_concat(net, plan, first=i == 0)})[0]
+        net = block.run(None, {"x": cp.pool_concat_chunk(net, plan.row_point if i == 0 else rows, whole)})[0]
     return net
 
 
