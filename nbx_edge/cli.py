@@ -193,7 +193,7 @@ def eval_cmd(
     from nbx_edge.eval.harness import PAPER_NOISE, QUICK_FRAMES, QUICK_NOISE, EvalConfig, run_eval
 
     try:
-        noise_m = tuple(float(s) for s in noise.split(",")) if noise else (QUICK_NOISE if quick else PAPER_NOISE)
+        noise_m = _floats("--noise", noise) if noise else (QUICK_NOISE if quick else PAPER_NOISE)
         config = EvalConfig(
             out_dir=out, data_dir=data, sim_seed=sim, n_frames=frames if frames is not None else (QUICK_FRAMES if quick else None),
             noise_m=noise_m, yaw_noise_deg=yaw_noise, noise_all_axes=noise_all_axes, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
@@ -203,12 +203,20 @@ def eval_cmd(
                                                 "queries_per_axis": queries,
                                                 "edge_overrides": {} if update_threshold is None
                                                 else {"voxel_update_threshold": update_threshold}},
-            tau_occ=tuple(float(t) for t in tau_occ.split(",")) if tau_occ else ())
+            tau_occ=_floats("--tau-occ", tau_occ) if tau_occ else ())
         run_eval(config)
     except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     typer.echo(f"wrote {out}/results.json, {out}/table.md, {out}/recall_vs_sigma.png, {out}/safety_vs_sigma.png")
+
+
+def _floats(option: str, text: str) -> tuple[float, ...]:
+    """'0,0.075' -> (0.0, 0.075); a bad item raises ValueError naming the option."""
+    try:
+        return tuple(float(t) for t in text.split(","))
+    except ValueError:
+        raise ValueError(f"{option} takes comma-separated numbers, got {text!r}") from None
 
 
 if __name__ == "__main__":   # python -m nbx_edge.cli ...

@@ -62,6 +62,8 @@ def test_redwood_tsdf_and_reference_cache(tmp_path, redwood_dir):
     (("--sim", 0, "--noise", "0,-1"), "noise levels"),
     (("--sim", 0, "--methods", "nbx", "--tau-occ", "1.5"), "tau_occ"),
     (("--sim", 0, "--methods", "nbx", "--update-threshold", "1.5"), "voxel_update_threshold"),
+    (("--sim", 0, "--methods", "nbx", "--tau-occ", "0.5,"), "--tau-occ takes comma-separated numbers"),
+    (("--sim", 0, "--noise", "0,x"), "--noise takes comma-separated numbers"),
 ])
 def test_bad_input_is_named(tmp_path, args, message):
     r = nbx_edge(*args, "--out", tmp_path / "o")
