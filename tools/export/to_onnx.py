@@ -212,8 +212,10 @@ def _exact_skip_inputs(graph) -> int:
         for j, name in enumerate(add.input):
             dq = producer.get(name)
             q = producer.get(dq.input[0]) if dq is not None and dq.op_type == "DequantizeLinear" else None
-            src = producer.get(q.input[0]) if q is not None and q.op_type == "QuantizeLinear" else None
-            if q is not None and q.op_type == "QuantizeLinear" and (src is None or src.op_type != "Conv"):
+            if q is None or q.op_type != "QuantizeLinear":
+                continue
+            src = producer.get(q.input[0])  # None: a graph input
+            if src is None or src.op_type != "Conv":
                 add.input[j] = q.input[0]
                 changed += 1
     return changed
