@@ -95,6 +95,8 @@ class Edge:
         maps = scratch.query_arrays()
         seg = np.zeros((1, 2, 3))
         qry.is_free_batch(maps, seg, 0.1, False, self._origin, self._spacing, self._n, self._thr_q)
+        qry.is_free_map_segment(maps, self._T_net_map, seg[0], 0.1, False, self._origin, self._spacing, self._n,
+                                self._thr_q)
         qry.occupancy_batch(maps, seg[0], self._origin, self._spacing, self._n, self._thr_q)
         qry.ray_ranges(maps, np.zeros(3), np.array([[1.0, 0.0, 0.0]]), 0.1, 0.05, self._origin, self._spacing,
                        self._n, self._thr_q)
@@ -303,19 +305,23 @@ class Edge:
 
         Unknown space counts as free only with unknown_is_free=True. Same answer as is_free_batch.
         """
-        seg = np.asarray(segment, np.float64)
+        seg = np.ascontiguousarray(segment, np.float64)  # one numba specialization
         if seg.shape != (2, 3):
             raise ValueError(f"segment must be [2,3] (start, end), got shape {seg.shape}")
-        return bool(self.is_free_batch(seg[None], radius, unknown_is_free)[0])
+        radius = _checked_radius(radius)
+        with self._query_lock:  # one numba call: the latency planners see (no temporaries, no batch)
+            answer = qry.is_free_map_segment(self.map.query_arrays(), self._T_net_map, seg, radius,
+                                             bool(unknown_is_free), self._origin, self._spacing, self._n, self._thr_q)
+        if answer < 0:
+            raise ValueError(f"segment must be finite, got {seg.tolist()}")
+        return answer == 1
 
     def is_free_batch(self, segments: np.ndarray, radius: float = 0.0, unknown_is_free: bool = False) -> np.ndarray:
         """segments [N,2,3] (map frame) -> bool [N]; see is_free."""
         seg = np.asarray(segments, np.float64)
         if seg.ndim != 3 or seg.shape[1:] != (2, 3) or not np.all(np.isfinite(seg)):
             raise ValueError(f"segments must be a finite [N,2,3] array, got shape {seg.shape}")
-        radius = float(radius)
-        if not (radius >= 0.0 and math.isfinite(radius)):
-            raise ValueError(f"radius must be a finite number >= 0, got {radius}")
+        radius = _checked_radius(radius)
         sn = geo.transform_points_f64(self._T_net_map, seg.reshape(-1, 3)).reshape(seg.shape)
         with self._query_lock:
             return qry.is_free_batch(self.map.query_arrays(), sn, radius, bool(unknown_is_free),
@@ -502,3 +508,10 @@ def _check_transform(name: str, T) -> np.ndarray:
         raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
     return np.ascontiguousarray(T)
 
+
+
+def _checked_radius(radius) -> float:
+    radius = float(radius)
+    if not (radius >= 0.0 and math.isfinite(radius)):
+        raise ValueError(f"radius must be a finite number >= 0, got {radius}")
+    return radius

@@ -11,7 +11,8 @@ q_lo + k t, k = 0..n-1). A point takes the state of its nearest node.
   nodes count as free only with unknown_is_free). Every point within `radius` of the segment has
   its nearest node in that set, so a true answer covers the whole swept capsule.
 - ``ray_ranges``: distance along each ray to the first non-free sample.
-The batch kernels loop the scalar kernel, so scalar and batch answers are identical.
+The batch kernels loop the scalar kernel, so scalar and batch answers are identical;
+``is_free_map_segment`` is the scalar call from Python (map-frame segment, transformed in the kernel).
 """
 
 from __future__ import annotations
@@ -149,6 +150,23 @@ def is_free_one(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_q):
         if not _is_free_piece(maps, p0, p1, radius, unknown_is_free, origin, spacing, n, thr_q):
             return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def is_free_map_segment(maps, T_net_map, segment_map, radius, unknown_is_free, origin, spacing, n, thr_q):
+    """Scalar entry from Python: segment [2,3] in the MAP frame, moved by T_net_map [4,4] here (one
+    call, no temporaries). Returns 1 (free), 0 (not free) or -1 (a coordinate is not finite)."""
+    for k in range(3):
+        if not (math.isfinite(segment_map[0, k]) and math.isfinite(segment_map[1, k])):
+            return -1
+    a = np.empty(3)
+    b = np.empty(3)
+    for k in range(3):
+        a[k] = (T_net_map[k, 0] * segment_map[0, 0] + T_net_map[k, 1] * segment_map[0, 1]
+                + T_net_map[k, 2] * segment_map[0, 2] + T_net_map[k, 3])
+        b[k] = (T_net_map[k, 0] * segment_map[1, 0] + T_net_map[k, 1] * segment_map[1, 1]
+                + T_net_map[k, 2] * segment_map[1, 2] + T_net_map[k, 3])
+    return 1 if is_free_one(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_q) else 0
 
 
 @njit(cache=True, nogil=True)

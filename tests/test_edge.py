@@ -95,6 +95,23 @@ def test_scalar_and_batch_agree(edge, sim):
         assert si[0] == s[i] and (np.isnan(pi[0]) and np.isnan(p[i]) or pi[0] == p[i])
 
 
+def test_is_free_refuses_bad_segments_and_radii(edge):
+    ok = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    for bad in ([[0, 0, 0], [np.nan, 0, 0]], [[np.inf, 0, 0], [1, 0, 0]]):
+        with pytest.raises(ValueError, match="segment must be finite"):
+            edge.is_free(np.array(bad, float))
+        with pytest.raises(ValueError, match="segments must be a finite"):
+            edge.is_free_batch(np.array(bad, float)[None])
+    with pytest.raises(ValueError, match=r"segment must be \[2,3\]"):
+        edge.is_free(np.zeros((3, 3)))
+    for r in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="radius must be"):
+            edge.is_free(ok, radius=r)
+        with pytest.raises(ValueError, match="radius must be"):
+            edge.is_free_batch(ok[None], radius=r)
+    assert edge.is_free(ok.tolist()) == bool(edge.is_free_batch(ok[None])[0])  # lists are accepted
+
+
 def test_ray_ranges_consistent_with_occupancy(edge, sim):
     _, _, frames = sim
     o = frames[-1].T_world_cam[:3, 3]
