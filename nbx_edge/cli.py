@@ -180,6 +180,9 @@ def eval_cmd(
                                            "--input-fraction 0.1)"),
     queries: int = typer.Option(None, "--queries", help="nbx occupancy nodes per voxel axis (default 25; 13 at 0.5 m)"),
     decode_every_frame: bool = typer.Option(False, "--decode-every-frame", help="nbx decodes every frame (onboard)"),
+    measured_nodes: bool = typer.Option(True, "--measured-nodes/--no-measured-nodes",
+                                        help="nbx queries block the nodes nearest to measured returns (the runtime's "
+                                        "default); --no-measured-nodes scores the net's occupancy alone"),
     precision: str = typer.Option("int8", "--precision", help="nbx model precision: int8 | fp32"),
     tau_occ: str = typer.Option(None, "--tau-occ", help="nbx occupancy threshold(s), comma-separated: each is "
                                 "scored on the same map (default: the models' tau_occ)"),
@@ -201,8 +204,9 @@ def eval_cmd(
             progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
                                                 "model_precision": precision, "decode_every_frame": decode_every_frame,
                                                 "queries_per_axis": queries,
-                                                "edge_overrides": {} if update_threshold is None
-                                                else {"voxel_update_threshold": update_threshold}},
+                                                "edge_overrides": {"measured_nodes_occupied": measured_nodes,
+                                                                   **({} if update_threshold is None else
+                                                                      {"voxel_update_threshold": update_threshold})}},
             tau_occ=_floats("--tau-occ", tau_occ) if tau_occ else ())
         run_eval(config)
     except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError

@@ -65,6 +65,8 @@ class EdgeConfig:
     map_radius_m: float = 0.0  # 0: no bound; else voxels whose centre is farther from the sensor are dropped
     # Occupancy.
     tau_occ: float | None = None  # a query node is free if P_occ < tau_occ; None: the models' value
+    measured_nodes_occupied: bool = True  # a decoded node nearest to a measured return (any valid pixel)
+    #                                       is occupied in queries whatever the net decodes (not in the mesh)
     # Models.
     model_dir: str | None = None  # exported ONNX models; None: the bundled default
     model_precision: str = "int8"  # "int8" (static QDQ) | "fp32"
@@ -99,6 +101,7 @@ class EdgeConfig:
             raise ConfigError(f"queries_per_axis must be an integer in [2, 128], got {self.queries_per_axis!r}")
         _check_bool("boundary_interpolation", self.boundary_interpolation)
         _check_bool("carve_free_space", self.carve_free_space)
+        _check_bool("measured_nodes_occupied", self.measured_nodes_occupied)
         if self.boundary_interpolation and self.input_size_m <= self.voxel_size_m:
             raise ConfigError("boundary_interpolation needs input_size_m > voxel_size_m")
         _check_range("depth_min_m", self.depth_min_m, 0.0, 100.0)

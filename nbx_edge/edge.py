@@ -25,6 +25,7 @@ import numpy as np
 
 from nbx_edge import boundary
 from nbx_edge import geometry as geo
+from nbx_edge import neural_map as nm
 from nbx_edge import queries as qry
 from nbx_edge.config import EdgeConfig
 from nbx_edge.intrinsics import Intrinsics
@@ -36,7 +37,7 @@ OCCUPIED = int(qry.OCCUPIED)
 
 DECODE_CHUNK = 8  # voxels per fusion+decoder call
 MAX_VOXELS_PER_RAY = 4096
-STAGES = ("sample", "bin", "allocate", "encode", "fuse", "decode", "blend_summary", "publish")
+STAGES = ("sample", "bin", "allocate", "measure", "encode", "fuse", "decode", "blend_summary", "publish")
 
 
 def get_nets(config: EdgeConfig, models=None):
@@ -95,6 +96,11 @@ class Edge:
         maps = scratch.query_arrays()
         seg = np.zeros((1, 2, 3))
         qry.is_free_batch(maps, seg, 0.1, False, self._origin, self._spacing, self._n, self._thr_q)
+        nm.measured_nodes(pts, self._origin, self._spacing, self._n, scratch.table_keys, scratch.table_slots,
+                          scratch.dense, scratch.node_hit)
+        nm.depth_measured_nodes(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4), self._origin, self._spacing, self._n,
+                                scratch.table_keys, scratch.table_slots, scratch.dense, scratch.node_hit)
+        nm.block_summary(scratch.logits[:1], scratch.node_hit[:1], scratch.nb)
         qry.is_free_map_segment(maps, self._T_net_map, seg[0], 0.1, False, self._origin, self._spacing, self._n,
                                 self._thr_q)
         qry.occupancy_batch(maps, seg[0], self._origin, self._spacing, self._n, self._thr_q)
@@ -135,7 +141,8 @@ class Edge:
             hits = geo.depth_hit_keys(depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx,
                                       intrinsics.cy, T_net_cam, self._origin, cfg.voxel_size_m)
             self._tick("sample", t0)
-            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, hits)
+            measured = (depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, T_net_cam)
+            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, hits, measured)
 
     def integrate_points(self, points_map: np.ndarray, sensor_origin: np.ndarray, stamp=None) -> dict:
         """Fuse already sampled points [N,3] (map frame) seen from sensor_origin [3] (map frame).
@@ -153,9 +160,10 @@ class Edge:
             o_net = geo.transform_points_f64(self._T_net_map, origin[None])[0]
             return self._integrate_net(pts_net, o_net, stamp)
 
-    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, hit_keys=None) -> dict:
+    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, hit_keys=None, measured=None) -> dict:
         """Bin, allocate, encode, decode and publish network-frame points; hit_keys: voxels holding
-        measured points (default: those of pts)."""
+        measured points (default: those of pts); measured: (depth, pixels, units, fx, fy, cx, cy,
+        T_net_cam) of all the frame's valid pixels, whose nearest nodes become measured (default: pts)."""
         cfg = self.config
         t0 = time.perf_counter()
         if pts.shape[0]:
@@ -178,6 +186,9 @@ class Edge:
             carve_slots = self.map.allocate(carve_keys)
             dense = self.map.allocate_dense(enc_slots)
         self._tick("allocate", t0)
+        t0 = time.perf_counter()
+        hit_nodes = self._measured_nodes(pts, measured) if cfg.measured_nodes_occupied else None
+        self._tick("measure", t0)
         if keys.shape[0]:
             t0 = time.perf_counter()
             _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m,
@@ -186,7 +197,7 @@ class Edge:
             self.map.accumulate(dense, np.asarray(latents, np.float32))
             self._tick("encode", t0)
         decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame, hit_slots=hit_slots,
-                                     observed_slots=carve_slots, encoded_slots=enc_slots)
+                                     observed_slots=carve_slots, encoded_slots=enc_slots, hit_nodes=hit_nodes)
         self._evict(sensor_net)
         self._frames += 1
         self._points += int(pts.shape[0])
@@ -194,6 +205,16 @@ class Edge:
         self._last_stamp = stamp
         return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
+
+    def _measured_nodes(self, pts: np.ndarray, measured) -> np.ndarray:
+        """Flat indices of the not yet measured nodes nearest to this frame's returns, in voxels with
+        latent storage (writer side: reads the map without the query lock, which only it mutates)."""
+        m = self.map
+        if measured is None:
+            return nm.measured_nodes(pts, self._origin, self._spacing, self._n, m.table_keys, m.table_slots, m.dense,
+                                     m.node_hit)
+        return nm.depth_measured_nodes(*measured, self._origin, self._spacing, self._n, m.table_keys, m.table_slots,
+                                       m.dense, m.node_hit)
 
     def _evict(self, sensor_net: np.ndarray) -> int:
         """Memory bound (writer side): drop voxels whose centre is beyond map_radius_m of the sensor
@@ -224,7 +245,7 @@ class Edge:
         with self._write_lock:
             return self._decode_dirty(0)
 
-    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None, encoded_slots=None) -> int:
+    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None, encoded_slots=None, hit_nodes=None) -> int:
         """Fusion + decoder on dirty voxels (into new buffers), then one publish under the lock."""
         cfg = self.config
         m = self.map
@@ -259,15 +280,15 @@ class Edge:
             t_over_2m = self._spacing / (cfg.query_size_m - cfg.voxel_size_m)
             grids = boundary.blend(geo.unpack_keys(m.dense_keys[grids_idx]), m.table_keys, m.table_slots, m.dense,
                                    m.has_raw, m.raw_ext, self._n, e, t_over_2m)
-        bm, vm = block_summary(grids, m.nb) if grids is not None and len(grids_idx) else (None, None)
+        bm, vm = block_summary(grids, m.node_hit[grids_idx], m.nb) if grids is not None and len(grids_idx) else (None, None)
         self._tick("blend_summary", t0)
         t0 = time.perf_counter()
         with self._query_lock:
             if dirty.shape[0]:
                 m.publish(hit_slots, observed_slots, grids_idx, grids, bm, vm, decoded_idx=dirty,
-                          encoded_slots=encoded_slots)
+                          encoded_slots=encoded_slots, hit_nodes=hit_nodes)
             else:
-                m.publish(hit_slots, observed_slots, encoded_slots=encoded_slots)
+                m.publish(hit_slots, observed_slots, encoded_slots=encoded_slots, hit_nodes=hit_nodes)
         self._tick("publish", t0)
         self._voxels_decoded_total += int(dirty.shape[0])
         return int(dirty.shape[0])
@@ -424,7 +445,7 @@ class Edge:
         return {"slot_keys": m.slot_keys[:s].copy(), "qstate": m.qstate[:s].copy(), "hit": m.hit[:s].copy(),
                 "dense": m.dense[:s].copy(), "dense_keys": m.dense_keys[:d].copy(),
                 "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(), "dirty": m.dirty[:d].copy(),
-                "logits": m.logits[:d].copy(), "raw_ext": m.raw_ext[:d].copy(), "has_raw": m.has_raw[:d].copy()}
+                "logits": m.logits[:d].copy(), "node_hit": m.node_hit[:d].copy(), "raw_ext": m.raw_ext[:d].copy(), "has_raw": m.has_raw[:d].copy()}
 
     def _restore(self, a: dict) -> None:
         from nbx_edge.mapfile import MapFileError
@@ -441,6 +462,10 @@ class Edge:
         if a["logits"].shape[1:] != m.logits.shape[1:] or a["latent_sum"].shape[1:] != m.latent_sum.shape[1:] \
                 or a["raw_ext"].shape[1:] != m.raw_ext.shape[1:]:
             raise MapFileError("map file arrays do not match its config (grid or latent shape)")
+        node_hit = a.get("node_hit", np.zeros(a["logits"].shape, np.bool_))  # maps saved before measured nodes
+        if node_hit.shape != a["logits"].shape or node_hit.dtype != np.bool_:
+            raise MapFileError(f"map file array node_hit must be bool {list(a['logits'].shape)}, got "
+                               f"{node_hit.dtype} {list(node_hit.shape)}")
         if not (np.all(a["dense"] < d) and np.all(a["dense"] >= -1)):
             raise MapFileError("map file has dense indices out of range")
         with self._query_lock:
@@ -458,10 +483,11 @@ class Edge:
             m.count[:d] = a["count"]
             m.dirty[:d] = a["dirty"]
             m.logits[:d] = a["logits"]
+            m.node_hit[:d] = node_hit
             m.raw_ext[:d] = a["raw_ext"]
             m.has_raw[:d] = a["has_raw"]
             if d:
-                m.block_max[:d], m.voxel_max[:d] = block_summary(m.logits[:d], m.nb)
+                m.block_max[:d], m.voxel_max[:d] = block_summary(m.logits[:d], m.node_hit[:d], m.nb)
 
     def export_mesh(self, path) -> dict:
         """Marching cubes at tau_occ over the decoded voxels -> binary PLY (map frame)."""

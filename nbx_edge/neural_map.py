@@ -10,17 +10,19 @@ Storage (numpy arrays, usable from numba):
   after 3 / 30 / 300 observations, decoded logits by 1e-3 / 3e-3 / 3e-2; 300 is 10 s of
   hovering at 30 Hz, so float32), ``count``
   int32 (N_v), ``dirty`` bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024,
-  rounded up towards occupied: error < 1e-3, 2 bytes per node), ``block_max`` int16 [nb,nb,nb]
-  (max of each 5^3 node block) and ``voxel_max`` int16.
+  rounded up towards occupied: error < 1e-3, 2 bytes per node), ``node_hit`` bool [n,n,n] (the node
+  is the nearest of a measured return), ``block_max`` int16 [nb,nb,nb] (max of each 5^3 node block,
+  a measured node counting as +32767) and ``voxel_max`` int16.
 
 Tri-state (architecture.md §5, paper Sec. 3.3): a key not in the table is unknown; a voxel
 allocated as observed (crossed by sensor rays, no return) with N_v = 0 is free; a voxel whose cube
 held measured returns (any valid pixel of a frame, not only the sample) but that was never encoded (below the 5% threshold), or that is encoded but not yet
 decoded for the first time, stays unknown (conservative: measured surface is never called free);
-a decoded voxel is free per node where P_occ < tau_occ, occupied elsewhere.
+a decoded voxel is free per node where P_occ < tau_occ and no measured return has that node as
+its nearest (``node_hit``, kept when EdgeConfig.measured_nodes_occupied), occupied elsewhere.
 
 Threading: one writer (Edge holds its integrate lock) mutates latents freely; everything queries
-read (table, qstate, dense, logits, block_max, voxel_max) changes only inside ``publish``/
+read (table, qstate, dense, logits, node_hit, block_max, voxel_max) changes only inside ``publish``/
 ``allocate``, which the caller runs under the query lock. New slots start as VOXEL_UNKNOWN, which
 queries cannot tell from an absent key, so allocation never exposes partial state.
 """
@@ -29,6 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from nbx_edge.geometry import pack_key
 
 LATENT_SHAPE = (128, 6, 6, 6)
 BLOCK = 5  # nodes per summary block edge
@@ -112,8 +116,9 @@ def quantized_threshold(logit_tau: float) -> int:
 
 
 @njit(cache=True, nogil=True)
-def block_summary(logits, nb):
-    """Per-voxel block maxima [B,nb,nb,nb] and voxel maxima [B] (int16) of logits [B,n,n,n] int16."""
+def block_summary(logits, node_hit, nb):
+    """Per-voxel block maxima [B,nb,nb,nb] and voxel maxima [B] (int16) of logits [B,n,n,n] int16,
+    a measured node (node_hit [B,n,n,n]) counting as +32767 (the queries' cull: no free answer there)."""
     B, n = logits.shape[0], logits.shape[1]
     bm = np.full((B, nb, nb, nb), np.int16(-32768))
     vm = np.full(B, np.int16(-32768))
@@ -121,13 +126,83 @@ def block_summary(logits, nb):
         for x in range(n):
             for y in range(n):
                 for z in range(n):
-                    v = logits[b, x, y, z]
+                    v = np.int16(32767) if node_hit[b, x, y, z] else logits[b, x, y, z]
                     bx, by, bz = x // BLOCK, y // BLOCK, z // BLOCK
                     if v > bm[b, bx, by, bz]:
                         bm[b, bx, by, bz] = v
                     if v > vm[b]:
                         vm[b] = v
     return bm, vm
+
+
+@njit(cache=True, nogil=True)
+def _nodes_of_points(xyz, origin, spacing, n, table_keys, table_slots, dense, node_hit):
+    """Distinct flat node indices d n^3 + (kx n + ky) n + kz (ascending) of the nodes nearest to
+    network-frame points xyz [N,3], in voxels with latent storage (dense d >= 0), not measured yet."""
+    flat_hit = node_hit.reshape(-1)
+    out = np.empty(xyz.shape[0], np.int64)
+    m = 0
+    last_key = np.int64(-1)
+    d = -1
+    last = np.int64(-1)
+    for i in range(xyz.shape[0]):
+        g0 = np.int64(np.floor((xyz[i, 0] - origin[0]) / spacing + 0.5))
+        g1 = np.int64(np.floor((xyz[i, 1] - origin[1]) / spacing + 0.5))
+        g2 = np.int64(np.floor((xyz[i, 2] - origin[2]) / spacing + 0.5))
+        v0, v1, v2 = g0 // n, g1 // n, g2 // n
+        key = pack_key(v0, v1, v2)
+        if key != last_key:  # neighbouring points mostly share a voxel
+            s = hash_lookup(table_keys, table_slots, key)
+            d = dense[s] if s >= 0 else -1
+            last_key = key
+        if d < 0:
+            continue
+        f = ((np.int64(d) * n + (g0 - v0 * n)) * n + (g1 - v1 * n)) * n + (g2 - v2 * n)
+        if f != last and not flat_hit[f]:
+            out[m] = f
+            m += 1
+            last = f
+    return np.unique(out[:m])
+
+
+@njit(cache=True, nogil=True)
+def measured_nodes(points, origin, spacing, n, table_keys, table_slots, dense, node_hit):
+    """Flat indices (ascending, distinct) of the not yet measured nodes nearest to points [N,3]
+    (network frame), in voxels with latent storage (node_hit [D,n,n,n]: the writer's view)."""
+    return _nodes_of_points(points.astype(np.float64), origin, spacing, n, table_keys, table_slots, dense, node_hit)
+
+
+@njit(cache=True, nogil=True)
+def depth_measured_nodes(depth, pixels, units_per_m, fx, fy, cx, cy, T, origin, spacing, n,
+                         table_keys, table_slots, dense, node_hit):
+    """measured_nodes of the returns of pixels [k] of a depth frame (camera model of
+    geometry.pixels_to_camera_points, T 4x4 camera -> network frame)."""
+    W = depth.shape[1]
+    scale = np.float32(units_per_m)
+    xyz = np.empty((pixels.shape[0], 3))
+    for i in range(pixels.shape[0]):
+        v = pixels[i] // W
+        u = pixels[i] - v * W
+        z = np.float64(np.float32(depth[v, u]) / scale)
+        x = (u - cx) * z / fx
+        y = (v - cy) * z / fy
+        for a in range(3):
+            xyz[i, a] = T[a, 0] * x + T[a, 1] * y + T[a, 2] * z + T[a, 3]
+    return _nodes_of_points(xyz, origin, spacing, n, table_keys, table_slots, dense, node_hit)
+
+
+@njit(cache=True, nogil=True)
+def _mark_nodes(node_hit, block_max, voxel_max, nodes, n):
+    """Set node_hit at flat nodes [M] and raise their block and voxel maxima to +32767."""
+    flat_hit = node_hit.reshape(-1)
+    n3 = n * n * n
+    for f in nodes:
+        flat_hit[f] = True
+        d = f // n3
+        r = f - d * n3
+        x, y, z = r // (n * n), (r // n) % n, r % n
+        block_max[d, x // BLOCK, y // BLOCK, z // BLOCK] = np.int16(32767)
+        voxel_max[d] = np.int16(32767)
 
 
 @njit(cache=True, nogil=True)
@@ -166,6 +241,7 @@ class NeuralMap:
         self.count = np.zeros(dense_capacity, np.int32)
         self.dirty = np.zeros(dense_capacity, np.bool_)
         self.logits = np.zeros((dense_capacity, self.n, self.n, self.n), np.int16)
+        self.node_hit = np.zeros((dense_capacity, self.n, self.n, self.n), np.bool_)
         self.block_max = np.zeros((dense_capacity, self.nb, self.nb, self.nb), np.int16)
         self.voxel_max = np.full(dense_capacity, 32767, np.int16)
         m = self.n + 2 * self.band_nodes + 1 if self.band_nodes >= 0 else 0
@@ -179,7 +255,7 @@ class NeuralMap:
 
     def query_arrays(self) -> tuple:
         """The arrays queries read, as one tuple (take it under the query lock)."""
-        return (self.table_keys, self.table_slots, self.qstate, self.dense, self.logits,
+        return (self.table_keys, self.table_slots, self.qstate, self.dense, self.logits, self.node_hit,
                 self.block_max, self.voxel_max)
 
     # --- allocation (caller holds the query lock) -----------------------------------------------
@@ -207,6 +283,7 @@ class NeuralMap:
             self.count[d] = 0
             self.dirty[d] = False
             self.voxel_max[d] = 32767
+            self.node_hit[d] = False
             self.has_raw[d] = False
             self.dense[s] = d
             self.n_dense += 1
@@ -226,6 +303,7 @@ class NeuralMap:
         self.count = _resized(self.count, cap)
         self.dirty = _resized(self.dirty, cap)
         self.logits = _resized(self.logits, cap)
+        self.node_hit = _resized(self.node_hit, cap)
         self.block_max = _resized(self.block_max, cap)
         self.voxel_max = _resized(self.voxel_max, cap, fill=32767)
         self.raw_ext = _resized(self.raw_ext, cap)
@@ -249,8 +327,9 @@ class NeuralMap:
 
     # --- publication (caller holds the query lock) ----------------------------------------------
     def publish(self, hit_slots=None, observed_slots=None, dense_idx=None, logits_q=None,
-                block_max=None, voxel_max=None, decoded_idx=None, encoded_slots=None) -> None:
-        """Make one frame's effect visible: hits, observed free voxels, new grids of dense_idx.
+                block_max=None, voxel_max=None, decoded_idx=None, encoded_slots=None, hit_nodes=None) -> None:
+        """Make one frame's effect visible: hits, observed free voxels, new grids of dense_idx, new
+        measured nodes (flat indices, measured_nodes).
 
         decoded_idx: the voxels whose decode this is (dirty cleared); default dense_idx.
         """
@@ -261,6 +340,8 @@ class NeuralMap:
             self.dirty[dense_idx if decoded_idx is None else decoded_idx] = False
             slots = self.slots_of(self.dense_keys[dense_idx])
             self.qstate[slots] = VOXEL_DECODED
+        if hit_nodes is not None and len(hit_nodes):
+            _mark_nodes(self.node_hit, self.block_max, self.voxel_max, np.asarray(hit_nodes, np.int64), self.n)
         empty = np.empty(0, np.int64)
         _publish_states(self.qstate, self.hit, self.dense,
                         empty if hit_slots is None else np.asarray(hit_slots, np.int64),
@@ -284,8 +365,8 @@ class NeuralMap:
         for name in ("slot_keys", "qstate", "hit"):
             np.take(getattr(self, name), s, axis=0, out=getattr(out, name)[:k])
         out.dense[:k] = np.where(d_old >= 0, remap[np.maximum(d_old, 0)], -1)
-        for name in ("dense_keys", "latent_sum", "count", "dirty", "logits", "block_max", "voxel_max", "raw_ext",
-                     "has_raw"):
+        for name in ("dense_keys", "latent_sum", "count", "dirty", "logits", "node_hit", "block_max", "voxel_max",
+                     "raw_ext", "has_raw"):
             np.take(getattr(self, name), d, axis=0, out=getattr(out, name)[:kd])
         out.n_slots, out.n_dense = k, kd
         out.table_keys, out.table_slots = _rehash(out.slot_keys, k, self.table_keys.shape[0])
@@ -302,7 +383,7 @@ class NeuralMap:
 
     def bytes_per_encoded_voxel(self) -> int:
         """Storage of one encoded voxel (latent sum, count, flags, decoded grid, summaries)."""
-        return int(self.latent_sum[0].nbytes + self.logits[0].nbytes + self.block_max[0].nbytes
+        return int(self.latent_sum[0].nbytes + self.logits[0].nbytes + self.node_hit[0].nbytes + self.block_max[0].nbytes
                    + self.voxel_max[0].nbytes + 4 + 1 + 8)
 
     def nbytes(self) -> int:

@@ -6,7 +6,8 @@ q_lo + k t, k = 0..n-1). A point takes the state of its nearest node.
 
 - ``occupancy``: per point, (P_occ, state): UNKNOWN (voxel not allocated, or allocated but holding
   unmodelled measurements) -> NaN; FREE voxel (observed, N_v = 0) -> 0.0; decoded voxel -> sigmoid
-  of the node logit, FREE if P_occ < tau_occ else OCCUPIED.
+  of the node logit, FREE if P_occ < tau_occ and the node holds no measured return, else OCCUPIED
+  (a measured node is OCCUPIED whatever the net decodes; its P_occ is still the net's).
 - ``is_free``: true iff every node within radius + t*sqrt(3)/2 of the segment is FREE (UNKNOWN
   nodes count as free only with unknown_is_free). Every point within `radius` of the segment has
   its nearest node in that set, so a true answer covers the whole swept capsule.
@@ -33,7 +34,7 @@ STATE_NAMES = {0: "unknown", 1: "free", 2: "occupied"}
 
 @njit(cache=True, nogil=True, inline="always")
 def _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q):
-    table_keys, table_slots, qstate, dense, logits, block_max, voxel_max = maps
+    table_keys, table_slots, qstate, dense, logits, node_hit, block_max, voxel_max = maps
     if s < 0:
         return UNKNOWN, np.nan
     q = qstate[s]
@@ -41,9 +42,10 @@ def _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q):
         return FREE, -np.inf
     if q != VOXEL_DECODED:
         return UNKNOWN, np.nan
-    lq = logits[dense[s], g0 - v0 * n, g1 - v1 * n, g2 - v2 * n]
+    d, x, y, z = dense[s], g0 - v0 * n, g1 - v1 * n, g2 - v2 * n
+    lq = logits[d, x, y, z]
     lg = np.float64(lq) / LOGIT_SCALE
-    if lq < thr_q:
+    if lq < thr_q and not node_hit[d, x, y, z]:
         return FREE, lg
     return OCCUPIED, lg
 
@@ -184,7 +186,7 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
         hi = max(a[k], b[k]) + R
         gmin[k] = np.int64(np.ceil((lo - origin[k]) / spacing))
         gmax[k] = np.int64(np.floor((hi - origin[k]) / spacing))
-    table_keys, table_slots, qstate, dense, logits, block_max, voxel_max = maps
+    table_keys, table_slots, qstate, dense, logits, node_hit, block_max, voxel_max = maps
     blo = np.empty(3, np.float64)
     bhi = np.empty(3, np.float64)
     vox_lo = np.empty(3, np.int64)
@@ -245,7 +247,7 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
                                 for y in range(y0, y1 + 1):
                                     py = origin[1] + (vox_lo[1] + y) * spacing
                                     for z in range(z0, z1 + 1):
-                                        if logits[d, x, y, z] < thr_q:
+                                        if logits[d, x, y, z] < thr_q and not node_hit[d, x, y, z]:
                                             continue
                                         pz = origin[2] + (vox_lo[2] + z) * spacing
                                         if _point_seg_dist2(px, py, pz, ax, ay, az, dx, dy, dz, dd) <= R2:

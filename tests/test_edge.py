@@ -9,6 +9,7 @@ import pytest
 from nbx_edge import Edge, EdgeConfig
 from nbx_edge.edge import FREE, OCCUPIED, UNKNOWN
 from nbx_edge.frames import R_ENU_NED, make_transform
+from nbx_edge import geometry as G
 from nbx_edge.mapfile import MapFileError
 
 N_FRAMES = 3
@@ -175,6 +176,54 @@ def test_unsampled_returns_are_never_free(nets):
     assert not e.is_free(np.array([[0.5, 0.5, 0.6], [0.5, 0.5, 2.5]]))
 
 
+def _nearest_nodes(edge, frame, intr) -> np.ndarray:
+    """numpy reference: global node indices [K,3] nearest to every valid pixel's return of a frame."""
+    z = frame.depth_mm.astype(np.float64) / 1000.0
+    v, u = np.nonzero((z > edge.config.depth_min_m) & (z < edge.config.depth_max_m))
+    z = z[v, u]
+    pc = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)
+    T = edge._T_net_map @ frame.T_world_cam
+    pn = pc @ T[:3, :3].T + T[:3, 3]
+    return np.floor((pn - edge._origin) / edge._spacing + 0.5).astype(np.int64)
+
+
+def test_measured_nodes_are_occupied(nets, sim):
+    """With measured_nodes_occupied (default) the node nearest to any return of a frame, in an encoded
+    voxel, is OCCUPIED whatever the net decodes; without it the map is the net's alone. The decoded
+    logits (and so the mesh) are the same either way."""
+    _, intr, frames = sim
+    on = _edge(nets, frames, intr)
+    off = _edge(nets, frames, intr, measured_nodes_occupied=False)
+    n, m = on.map.n_dense, on.map
+    assert off.map.n_dense == n and np.array_equal(off.map.logits[:n], m.logits[:n])
+    assert not off.map.node_hit.any()
+    n_ax = on._n
+    flagged = np.argwhere(m.node_hit[:n])  # [K, 4]: dense index, local node
+    g_flagged = G.unpack_keys(m.dense_keys[flagged[:, 0]]) * n_ax + flagged[:, 1:]
+    every = np.unique(np.concatenate([_nearest_nodes(on, f, intr) for f in frames[:N_FRAMES]]), axis=0)
+    last = np.unique(_nearest_nodes(on, frames[N_FRAMES - 1], intr), axis=0)
+    as_set = lambda g: {tuple(r) for r in g}  # noqa: E731
+    assert len(flagged) and as_set(g_flagged) <= as_set(every)  # only returns' nodes are flagged
+    slots = m.slots_of(G.pack_keys(last // n_ax))
+    encoded = last[(slots >= 0) & (m.dense[np.maximum(slots, 0)] >= 0)]
+    assert len(encoded) and as_set(encoded) <= as_set(g_flagged)  # the last frame's, all of them
+    # states at a threshold where the (random) net decodes about half of these nodes free
+    T_map_net = np.linalg.inv(on._T_net_map)
+    p_map = (on._origin + g_flagged * on._spacing) @ T_map_net[:3, :3].T + T_map_net[:3, 3]
+    tau = float(np.clip(np.median(on.occupancy(p_map)[0]), 0.01, 0.99))
+    for e in (on, off):
+        e.set_tau_occ(tau)
+    p_on, s_on = on.occupancy(p_map)
+    p_off, s_off = off.occupancy(p_map)
+    assert np.all(s_on == OCCUPIED) and np.array_equal(p_on, p_off)  # P_occ is the net's either way
+    assert np.any(s_off == FREE)
+    probe = _probe_points(sim, 4000, seed=6)
+    s_a, s_b = on.occupancy(probe)[1], off.occupancy(probe)[1]
+    assert np.all((s_a == s_b) | ((s_a == OCCUPIED) & (s_b == FREE)))  # only ever more conservative
+    segs = np.stack([p_map[:200], p_map[:200] + 0.01], 1)  # short segments at measured nodes
+    assert not on.is_free_batch(segs).any() and off.is_free_batch(segs).any()
+
+
 def test_empty_frame(nets, sim):
     _, intr, frames = sim
     e = Edge(EdgeConfig(map_frame="enu"), models=nets)
@@ -196,6 +245,19 @@ def test_save_load_round_trip_and_corrupt_file(edge, nets, sim, tmp_path):
     s1, s2 = edge.stats(), e2.stats()
     for k in ("frames", "voxels_allocated", "voxels_encoded", "voxels_free", "voxels_decoded", "voxels_unknown"):
         assert s1[k] == s2[k], k
+    n = edge.map.n_dense
+    assert edge.map.node_hit[:n].any() and np.array_equal(e2.map.node_hit[:n], edge.map.node_hit[:n])
+    assert np.array_equal(e2.map.block_max[:n], edge.map.block_max[:n])
+    # a map saved before measured nodes existed (no node_hit array) loads with none; a bad one is refused
+    from nbx_edge import mapfile
+
+    meta, arrays = mapfile.load(p)
+    old = {k: v for k, v in arrays.items() if k != "node_hit"}
+    mapfile.save(tmp_path / "old.nbxmap", meta, old)
+    assert not Edge.load(tmp_path / "old.nbxmap", models=nets).map.node_hit.any()
+    mapfile.save(tmp_path / "bad.nbxmap", meta, {**old, "node_hit": arrays["node_hit"][:, :3].copy()})
+    with pytest.raises(MapFileError, match="node_hit"):
+        Edge.load(tmp_path / "bad.nbxmap", models=nets)
     # a loaded map keeps integrating exactly like the original (same sampling stream)
     e1 = _edge(nets, frames, intr, n=1)
     e1.save(p)

@@ -5,12 +5,13 @@ import pytest
 
 from nbx_edge import geometry as G
 from nbx_edge import queries as Q
-from nbx_edge.neural_map import NeuralMap, block_summary, quantize_logits, quantized_threshold
+from nbx_edge.neural_map import NeuralMap, block_summary, measured_nodes, quantize_logits, quantized_threshold
 
 N = 10
 T = 0.1  # node spacing (voxel 1 m, 10 nodes)
 THR = quantized_threshold(np.log(0.05 / 0.95))
 ORIGIN = np.array([0.0, 0.0, 0.0])
+MEASURED = (1.71, 1.31, 0.22)
 
 
 @pytest.fixture(scope="module")
@@ -28,9 +29,12 @@ def world():
     lg[0, 4:7, 3:6, 5:9] = 2.0  # obstacle in (1,0,0): nodes x 1.4..1.6, y 0.3..0.5, z 0.5..0.8
     lg[3, 9, 9, 9] = 0.0  # single occupied node at (1.9, 1.9, 1.9)
     q = quantize_logits(lg)
-    bm, vm = block_summary(q, m.nb)
+    bm, vm = block_summary(q, np.zeros(q.shape, np.bool_), m.nb)
     m.publish(hit_slots=s_unk, observed_slots=np.concatenate([s_free, s_dec, s_unk]), dense_idx=d, logits_q=q,
               block_max=bm, voxel_max=vm)
+    # a measured return at (1.71, 1.31, 0.22): its nearest node (1.7, 1.3, 0.2) is decoded free (-6)
+    nodes = measured_nodes(np.array([MEASURED]), ORIGIN, T, N, m.table_keys, m.table_slots, m.dense, m.node_hit)
+    m.publish(hit_nodes=nodes)
     return m
 
 
@@ -48,6 +52,22 @@ def test_occupancy_tri_state(world):
     # nearest node: 1.449 -> node 14 (occupied), 1.351 -> node 14, 1.349 -> node 13 (free)
     _, st = _occ(world, [[1.449, 0.4, 0.6], [1.351, 0.4, 0.6], [1.349, 0.4, 0.6]])
     assert list(st) == [Q.OCCUPIED, Q.OCCUPIED, Q.FREE]
+
+
+def test_measured_node_is_occupied_whatever_the_net_decodes(world):
+    """The node nearest to a measured return is OCCUPIED (P_occ stays the net's); its neighbours
+    and the free-decoded rest of the voxel are unchanged; segments through it are blocked."""
+    prob, st = _occ(world, [MEASURED, [1.7, 1.3, 0.2], [1.7, 1.3, 0.3], [1.8, 1.3, 0.2]])
+    assert list(st) == [Q.OCCUPIED, Q.OCCUPIED, Q.FREE, Q.FREE]
+    assert prob[0] == pytest.approx(1 / (1 + np.exp(6.0)), abs=1e-3)
+    maps = world.query_arrays()
+    through = (np.array([1.7, 1.3, 0.05]), np.array([1.7, 1.3, 0.45]))
+    beside = (np.array([1.7, 1.1, 0.05]), np.array([1.7, 1.1, 0.45]))
+    assert not Q.is_free_one(maps, *through, 0.0, False, ORIGIN, T, N, THR)
+    assert Q.is_free_one(maps, *beside, 0.0, False, ORIGIN, T, N, THR)
+    assert not Q.is_free_one(maps, *beside, 0.15, False, ORIGIN, T, N, THR)  # the radius reaches the node
+    rng_, st = Q.ray_ranges(maps, np.array([1.7, 1.3, 0.05]), np.array([[0.0, 0.0, 1.0]]), 1.0, 0.05, ORIGIN, T, N, THR)
+    assert st[0] == Q.OCCUPIED and rng_[0] == pytest.approx(0.1)  # z 0.15 is the first sample rounding to it
 
 
 def _brute_is_free(m, a, b, r, unknown_is_free):
