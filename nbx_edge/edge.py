@@ -89,17 +89,17 @@ class Edge:
         pix = geo.valid_pixels(depth, 1000.0, 0.0, 3.0)
         geo.valid_pixels(depth.astype(np.float32), 1.0, 0.0, 3.0)
         geo.pixels_to_camera_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0)
-        geo.depth_hit_keys(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4), self._origin, cfg.voxel_size_m)
+        geo.voxel_keys_of_points(geo.depth_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4)), self._origin,
+                                 cfg.voxel_size_m)
         geo.sample_without_replacement(4, 2, 0)
         scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes)
         scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64))
         maps = scratch.query_arrays()
         seg = np.zeros((1, 2, 3))
         qry.is_free_batch(maps, seg, 0.1, False, self._origin, self._spacing, self._n, self._thr_q)
-        nm.measured_nodes(pts, self._origin, self._spacing, self._n, scratch.table_keys, scratch.table_slots,
-                          scratch.dense, scratch.node_hit)
-        nm.depth_measured_nodes(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4), self._origin, self._spacing, self._n,
-                                scratch.table_keys, scratch.table_slots, scratch.dense, scratch.node_hit)
+        for returns in (pts, pts.astype(np.float64)):  # integrate_points' and integrate's
+            nm.measured_nodes(returns, self._origin, self._spacing, self._n, scratch.table_keys, scratch.table_slots,
+                              scratch.dense, scratch.node_hit)
         nm.block_summary(scratch.logits[:1], scratch.node_hit[:1], scratch.nb)
         qry.is_free_map_segment(maps, self._T_net_map, seg[0], 0.1, False, self._origin, self._spacing, self._n,
                                 self._thr_q)
@@ -138,16 +138,16 @@ class Edge:
             T_net_cam = self._T_net_map @ T_map_cam
             pts = geo.transform_points_f32(T_net_cam, pc)
             # measured surface at full resolution: a voxel holding any return is never called free
-            hits = geo.depth_hit_keys(depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx,
-                                      intrinsics.cy, T_net_cam, self._origin, cfg.voxel_size_m)
+            returns = geo.depth_points(depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
+                                       T_net_cam)
             self._tick("sample", t0)
-            measured = (depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, T_net_cam)
-            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, hits, measured)
+            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns)
 
     def integrate_points(self, points_map: np.ndarray, sensor_origin: np.ndarray, stamp=None) -> dict:
         """Fuse already sampled points [N,3] (map frame) seen from sensor_origin [3] (map frame).
 
-        The >voxel_update_threshold rule counts against N = len(points_map).
+        The >voxel_update_threshold rule counts against N = len(points_map); these points are also
+        the measured returns (measured_nodes_occupied).
         """
         pts = np.asarray(points_map)
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
@@ -160,10 +160,10 @@ class Edge:
             o_net = geo.transform_points_f64(self._T_net_map, origin[None])[0]
             return self._integrate_net(pts_net, o_net, stamp)
 
-    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, hit_keys=None, measured=None) -> dict:
-        """Bin, allocate, encode, decode and publish network-frame points; hit_keys: voxels holding
-        measured points (default: those of pts); measured: (depth, pixels, units, fx, fy, cx, cy,
-        T_net_cam) of all the frame's valid pixels, whose nearest nodes become measured (default: pts)."""
+    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None) -> dict:
+        """Bin, allocate, encode, decode and publish network-frame points; returns [M,3]: every
+        measured point of the frame (default: pts), whose voxels are never called free and whose
+        nearest nodes become measured."""
         cfg = self.config
         t0 = time.perf_counter()
         if pts.shape[0]:
@@ -174,8 +174,8 @@ class Edge:
                                  "from lattice_origin_net_m)")
         keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
                                                         cfg.input_size_m, cfg.voxel_update_threshold)
-        if hit_keys is None:
-            hit_keys = geo.voxel_keys_of_points(pts, self._origin, cfg.voxel_size_m)
+        returns = pts if returns is None else returns
+        hit_keys = geo.voxel_keys_of_points(returns, self._origin, cfg.voxel_size_m)
         carve_keys = (geo.carve_rays(pts, sensor_net, self._origin, cfg.voxel_size_m, MAX_VOXELS_PER_RAY)
                       if cfg.carve_free_space and pts.shape[0] else np.empty(0, np.int64))
         self._tick("bin", t0)
@@ -187,7 +187,9 @@ class Edge:
             dense = self.map.allocate_dense(enc_slots)
         self._tick("allocate", t0)
         t0 = time.perf_counter()
-        hit_nodes = self._measured_nodes(pts, measured) if cfg.measured_nodes_occupied else None
+        m = self.map  # read without the query lock: only this (writer) thread mutates it
+        hit_nodes = (nm.measured_nodes(returns, self._origin, self._spacing, self._n, m.table_keys, m.table_slots,
+                                       m.dense, m.node_hit) if cfg.measured_nodes_occupied else None)
         self._tick("measure", t0)
         if keys.shape[0]:
             t0 = time.perf_counter()
@@ -205,16 +207,6 @@ class Edge:
         self._last_stamp = stamp
         return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
-
-    def _measured_nodes(self, pts: np.ndarray, measured) -> np.ndarray:
-        """Flat indices of the not yet measured nodes nearest to this frame's returns, in voxels with
-        latent storage (writer side: reads the map without the query lock, which only it mutates)."""
-        m = self.map
-        if measured is None:
-            return nm.measured_nodes(pts, self._origin, self._spacing, self._n, m.table_keys, m.table_slots, m.dense,
-                                     m.node_hit)
-        return nm.depth_measured_nodes(*measured, self._origin, self._spacing, self._n, m.table_keys, m.table_slots,
-                                       m.dense, m.node_hit)
 
     def _evict(self, sensor_net: np.ndarray) -> int:
         """Memory bound (writer side): drop voxels whose centre is beyond map_radius_m of the sensor

@@ -143,6 +143,24 @@ def pixels_to_camera_points(depth, pixels, units_per_m, fx, fy, cx, cy):
 
 
 @njit(cache=True, nogil=True)
+def depth_points(depth, pixels, units_per_m, fx, fy, cx, cy, T):
+    """Points [k,3] float64 of flat pixel indices [k], moved by T (4x4, camera optical -> target
+    frame): pixels_to_camera_points then transform_points_f64 in one pass (every return of a frame)."""
+    W = depth.shape[1]
+    out = np.empty((pixels.shape[0], 3), np.float64)
+    scale = np.float32(units_per_m)
+    for i in range(pixels.shape[0]):
+        v = pixels[i] // W
+        u = pixels[i] - v * W
+        z = np.float64(np.float32(depth[v, u]) / scale)
+        x = (u - cx) * z / fx
+        y = (v - cy) * z / fy
+        for a in range(3):
+            out[i, a] = T[a, 0] * x + T[a, 1] * y + T[a, 2] * z + T[a, 3]
+    return out
+
+
+@njit(cache=True, nogil=True)
 def transform_points_f32(T, points):
     """Apply a 4x4 float64 transform to points [N,3] (any float dtype); float32 [N,3] out."""
     N = points.shape[0]
@@ -260,15 +278,24 @@ def bin_points(points, origin, voxel_size, input_size, threshold_fraction):
 
 @njit(cache=True, nogil=True)
 def voxel_keys_of_points(points, origin, voxel_size):
-    """Unique keys [U] (ascending) of the voxel cubes [lo, lo + d_V) containing points [N,3]."""
-    N = points.shape[0]
-    keys = np.empty(N, np.int64)
-    for i in range(N):
-        ijk = np.empty(3, np.int64)
-        for a in range(3):
-            ijk[a] = np.int64(np.floor((np.float64(points[i, a]) - origin[a]) / voxel_size))
-        keys[i] = pack_key(ijk[0], ijk[1], ijk[2])
-    return np.unique(keys)
+    """Unique keys [U] (ascending) of the voxel cubes [lo, lo + d_V) containing points [N,3].
+
+    Consecutive points mostly share a cube, so only key changes are kept before the sort. The
+    product with 1/d_V (4x faster here than the division) may put a point within an ulp of a face
+    in the neighbouring cube."""
+    inv = 1.0 / voxel_size
+    out = np.empty(points.shape[0], np.int64)
+    m = 0
+    last = np.int64(-2)
+    for i in range(points.shape[0]):
+        key = pack_key(np.int64(np.floor((np.float64(points[i, 0]) - origin[0]) * inv)),
+                       np.int64(np.floor((np.float64(points[i, 1]) - origin[1]) * inv)),
+                       np.int64(np.floor((np.float64(points[i, 2]) - origin[2]) * inv)))
+        if key != last:
+            out[m] = key
+            m += 1
+            last = key
+    return np.unique(out[:m])
 
 
 @njit(cache=True, nogil=True)
@@ -338,6 +365,7 @@ def carve_rays(points, sensor_origin, origin, voxel_size, max_voxels_per_ray):
                         new_table = np.full(table.shape[0] * 4, np.int64(-1))
                         for q in range(n_out):
                             _set_insert(new_table, out[q])
+                        _set_insert(new_table, key)  # the new table must hold it too
                         table = new_table
                 out[n_out] = key
                 n_out += 1
@@ -364,44 +392,3 @@ def transform_points_f64(T, points):
         for a in range(3):
             out[i, a] = T[a, 0] * points[i, 0] + T[a, 1] * points[i, 1] + T[a, 2] * points[i, 2] + T[a, 3]
     return out
-
-
-@njit(cache=True, nogil=True)
-def depth_hit_keys(depth, pixels, units_per_m, fx, fy, cx, cy, T, origin, voxel_size):
-    """Unique keys [U] (ascending) of the voxel cubes holding the points of ALL pixels [k].
-
-    Same camera model as pixels_to_camera_points, transformed by T (4x4, camera -> network frame).
-    Used to mark measured surface at full resolution, not only in the sampled points.
-    """
-    H, W = depth.shape
-    cap = 1024
-    table = np.full(cap * 4, np.int64(-1))
-    out = np.empty(cap, np.int64)
-    n_out = 0
-    scale = np.float32(units_per_m)
-    last = np.int64(-2)
-    for i in range(pixels.shape[0]):
-        v = pixels[i] // W
-        u = pixels[i] - v * W
-        z = np.float64(np.float32(depth[v, u]) / scale)
-        x = (u - cx) * z / fx
-        y = (v - cy) * z / fy
-        ijk0 = np.int64(np.floor((T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3] - origin[0]) / voxel_size))
-        ijk1 = np.int64(np.floor((T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3] - origin[1]) / voxel_size))
-        ijk2 = np.int64(np.floor((T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3] - origin[2]) / voxel_size))
-        key = pack_key(ijk0, ijk1, ijk2)
-        if key == last:
-            continue
-        last = key
-        if _set_insert(table, key):
-            if n_out == out.shape[0]:
-                bigger = np.empty(out.shape[0] * 2, np.int64)
-                bigger[:n_out] = out[:n_out]
-                out = bigger
-                new_table = np.full(out.shape[0] * 4, np.int64(-1))
-                for q in range(n_out):
-                    _set_insert(new_table, out[q])
-                table = new_table
-            out[n_out] = key
-            n_out += 1
-    return np.sort(out[:n_out])

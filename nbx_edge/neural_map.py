@@ -136,9 +136,13 @@ def block_summary(logits, node_hit, nb):
 
 
 @njit(cache=True, nogil=True)
-def _nodes_of_points(xyz, origin, spacing, n, table_keys, table_slots, dense, node_hit):
+def measured_nodes(xyz, origin, spacing, n, table_keys, table_slots, dense, node_hit):
     """Distinct flat node indices d n^3 + (kx n + ky) n + kz (ascending) of the nodes nearest to
-    network-frame points xyz [N,3], in voxels with latent storage (dense d >= 0), not measured yet."""
+    network-frame points xyz [N,3] (measured returns), in voxels with latent storage (dense d >= 0),
+    not measured yet (node_hit [D,n,n,n]: the writer's view). A product with 1/t (not the queries'
+    division) may round a point within an ulp of a node midpoint to the other node: both are within
+    t sqrt(3)/2 of it, which is all is_free's guarantee needs."""
+    inv = 1.0 / spacing
     flat_hit = node_hit.reshape(-1)
     out = np.empty(xyz.shape[0], np.int64)
     m = 0
@@ -146,9 +150,9 @@ def _nodes_of_points(xyz, origin, spacing, n, table_keys, table_slots, dense, no
     d = -1
     last = np.int64(-1)
     for i in range(xyz.shape[0]):
-        g0 = np.int64(np.floor((xyz[i, 0] - origin[0]) / spacing + 0.5))
-        g1 = np.int64(np.floor((xyz[i, 1] - origin[1]) / spacing + 0.5))
-        g2 = np.int64(np.floor((xyz[i, 2] - origin[2]) / spacing + 0.5))
+        g0 = np.int64(np.floor((np.float64(xyz[i, 0]) - origin[0]) * inv + 0.5))
+        g1 = np.int64(np.floor((np.float64(xyz[i, 1]) - origin[1]) * inv + 0.5))
+        g2 = np.int64(np.floor((np.float64(xyz[i, 2]) - origin[2]) * inv + 0.5))
         v0, v1, v2 = g0 // n, g1 // n, g2 // n
         key = pack_key(v0, v1, v2)
         if key != last_key:  # neighbouring points mostly share a voxel
@@ -163,32 +167,6 @@ def _nodes_of_points(xyz, origin, spacing, n, table_keys, table_slots, dense, no
             m += 1
             last = f
     return np.unique(out[:m])
-
-
-@njit(cache=True, nogil=True)
-def measured_nodes(points, origin, spacing, n, table_keys, table_slots, dense, node_hit):
-    """Flat indices (ascending, distinct) of the not yet measured nodes nearest to points [N,3]
-    (network frame), in voxels with latent storage (node_hit [D,n,n,n]: the writer's view)."""
-    return _nodes_of_points(points.astype(np.float64), origin, spacing, n, table_keys, table_slots, dense, node_hit)
-
-
-@njit(cache=True, nogil=True)
-def depth_measured_nodes(depth, pixels, units_per_m, fx, fy, cx, cy, T, origin, spacing, n,
-                         table_keys, table_slots, dense, node_hit):
-    """measured_nodes of the returns of pixels [k] of a depth frame (camera model of
-    geometry.pixels_to_camera_points, T 4x4 camera -> network frame)."""
-    W = depth.shape[1]
-    scale = np.float32(units_per_m)
-    xyz = np.empty((pixels.shape[0], 3))
-    for i in range(pixels.shape[0]):
-        v = pixels[i] // W
-        u = pixels[i] - v * W
-        z = np.float64(np.float32(depth[v, u]) / scale)
-        x = (u - cx) * z / fx
-        y = (v - cy) * z / fy
-        for a in range(3):
-            xyz[i, a] = T[a, 0] * x + T[a, 1] * y + T[a, 2] * z + T[a, 3]
-    return _nodes_of_points(xyz, origin, spacing, n, table_keys, table_slots, dense, node_hit)
 
 
 @njit(cache=True, nogil=True)

@@ -114,6 +114,10 @@ def test_carve_rays_matches_dense_sampling():
     assert dense <= got  # every voxel the segments cross is carved
     assert len(got - dense) <= 2  # (grazing corners only)
     assert np.all(np.diff(keys) > 0)
+    # rays crossing many voxels (twice each): the key set is rebuilt as it grows and stays duplicate-free
+    far = sensor + np.array([[40.0, 3.0, 1.0], [-30.0, 20.0, 5.0], [40.0, 3.0, 1.0], [-30.0, 20.0, 5.0]])
+    keys = G.carve_rays(far.astype(np.float32), sensor, origin, 0.02, 10000)
+    assert len(keys) > 4 * 1024 and np.all(np.diff(keys) > 0)
 
 
 def test_golden_points_and_crops(golden):
@@ -138,7 +142,9 @@ def test_golden_points_and_crops(golden):
                 assert np.array_equal(P[pidx[cidx == b]], z[f"c{J}_f{K}_points"])
 
 
-def test_depth_hit_keys_cover_every_pixel():
+def test_depth_points_and_their_voxel_keys():
+    """depth_points == transform of pixels_to_camera_points; voxel_keys_of_points == numpy's unique
+    cube keys (also for points in random order, where its consecutive-key shortcut rarely applies)."""
     rng = np.random.default_rng(2)
     depth = rng.integers(300, 2900, (60, 80)).astype(np.uint16)
     from nbx_edge.frames import make_transform, quat_to_rotation
@@ -146,7 +152,12 @@ def test_depth_hit_keys_cover_every_pixel():
     T = make_transform(quat_to_rotation(rng.normal(size=4)), rng.normal(size=3))
     origin = np.array([0.1, -0.3, 0.2])
     pix = G.valid_pixels(depth, 1000.0, 0.0, 3.0)
-    keys = G.depth_hit_keys(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5, T, origin, 0.5)
+    pts = G.depth_points(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5, T)
     pc = G.pixels_to_camera_points(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5)
-    ref = G.voxel_keys_of_points(G.transform_points_f64(T, pc), origin, 0.5)
-    assert np.array_equal(keys, ref)
+    assert np.array_equal(pts, G.transform_points_f64(T, pc))
+    for p in (pts, pts[rng.permutation(len(pts))], pts.astype(np.float32)):
+        for size in (0.5, 0.05):
+            ijk = np.floor((p.astype(np.float64) - origin) / size).astype(np.int64)
+            ref = np.unique(G.pack_keys(ijk))
+            assert np.array_equal(G.voxel_keys_of_points(p, origin, size), ref)
+    assert len(ref) > 2000

@@ -98,11 +98,11 @@ def test_boundary_blend_weights():
     assert prob[0, 0, c, c] == pytest.approx(p0, abs=1e-3)  # no neighbour at x = -1: own value
 
 
-def test_measured_nodes_from_points_and_depth_agree():
-    """measured_nodes (points) and depth_measured_nodes (pixels) flag the same nodes: the nearest node
-    of each return, in voxels with latent storage only, not those already measured; publishing
-    them sets node_hit and raises the block and voxel maxima (queries cannot cull those blocks)."""
-    from nbx_edge.neural_map import depth_measured_nodes, measured_nodes
+def test_measured_nodes():
+    """measured_nodes flags the nearest node of each return, in voxels with latent storage only, not
+    those already measured (numpy reference); publishing them sets node_hit and raises the block and
+    voxel maxima (queries cannot cull those blocks); compaction keeps them with their voxels."""
+    from nbx_edge.neural_map import measured_nodes
 
     n, t = 5, 0.2
     origin = np.zeros(3)
@@ -110,25 +110,16 @@ def test_measured_nodes_from_points_and_depth_agree():
     s = m.allocate(G.pack_keys(np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1]])))
     m.allocate_dense(s[:2])  # voxel (0,1,1) is allocated without latents
     rng = np.random.default_rng(0)
-    depth = rng.integers(1050, 1950, (6, 8)).astype(np.uint16)  # mm, camera looking along +z
-    depth[0, 0] = 0
-    pix = np.flatnonzero(depth.reshape(-1) > 0)
-    fx = fy = 4.0
-    cx, cy = 3.5, 2.5
-    T = np.eye(4)
-    T[:3, 3] = (0.5, 0.3, 0.0)
-    v, u = np.divmod(pix, depth.shape[1])
-    z = depth.reshape(-1)[pix].astype(np.float64) / 1000.0
-    pts = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1) + T[:3, 3]
-    a = measured_nodes(pts, origin, t, n, m.table_keys, m.table_slots, m.dense, m.node_hit)
-    b = depth_measured_nodes(depth, pix, 1000.0, fx, fy, cx, cy, T, origin, t, n, m.table_keys, m.table_slots,
-                             m.dense, m.node_hit)
-    g = np.floor(pts / t + 0.5).astype(np.int64)
-    d = m.dense[np.maximum(m.slots_of(G.pack_keys(g // n)), 0)]
-    keep = (m.slots_of(G.pack_keys(g // n)) >= 0) & (d >= 0)
-    loc = g - (g // n) * n
-    ref = np.unique((((d * n + loc[:, 0]) * n + loc[:, 1]) * n + loc[:, 2])[keep])
-    assert len(ref) and np.array_equal(a, ref) and np.array_equal(b, ref) and not keep.all()
+    pts = rng.uniform([0.0, 0.0, 0.9], [2.0, 2.0, 2.1], (3000, 3))
+    for p in (pts, pts.astype(np.float32)):
+        a = measured_nodes(p, origin, t, n, m.table_keys, m.table_slots, m.dense, m.node_hit)
+        g = np.floor((p.astype(np.float64) - origin) / t + 0.5).astype(np.int64)
+        slot = m.slots_of(G.pack_keys(g // n))
+        d = m.dense[np.maximum(slot, 0)]
+        keep = (slot >= 0) & (d >= 0)
+        loc = g - (g // n) * n
+        ref = np.unique((((d * n + loc[:, 0]) * n + loc[:, 1]) * n + loc[:, 2])[keep])
+        assert len(ref) > 50 and not keep.all() and np.array_equal(a, ref)
     m.block_max[:2] = -5
     m.voxel_max[:2] = -5
     m.publish(hit_nodes=a)
@@ -136,7 +127,6 @@ def test_measured_nodes_from_points_and_depth_agree():
     assert set(np.unique(a // n ** 3)) == {0, 1} and np.all(m.voxel_max[:2] == 32767)
     bm, vm = block_summary(np.full((2, n, n, n), -5, np.int16), m.node_hit[:2], m.nb)
     assert np.array_equal(bm, m.block_max[:2]) and np.array_equal(vm, m.voxel_max[:2])
-    # measured already: nothing new; compaction keeps the flags with their voxels
     assert measured_nodes(pts, origin, t, n, m.table_keys, m.table_slots, m.dense, m.node_hit).size == 0
     c = m.compacted(np.array([False, True, True]))
     assert np.array_equal(c.node_hit[0], m.node_hit[1])
