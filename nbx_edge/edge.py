@@ -88,7 +88,6 @@ class Edge:
         depth = np.zeros((2, 2), np.uint16)
         pix = geo.valid_pixels(depth, 1000.0, 0.0, 3.0)
         geo.valid_pixels(depth.astype(np.float32), 1.0, 0.0, 3.0)
-        geo.pixels_to_camera_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0)
         geo.voxel_keys_of_points(geo.depth_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4)), self._origin,
                                  cfg.voxel_size_m)
         geo.sample_without_replacement(4, 2, 0)
@@ -132,14 +131,12 @@ class Edge:
             pix = geo.valid_pixels(depth, units, cfg.depth_min_m, cfg.depth_max_m)
             k = geo.sample_count(pix.shape[0], cfg.sampling_ratio)
             seed = (cfg.sampling_seed * 0x9E3779B1 + self._frames * 0x85EBCA77 + 1) & 0xFFFFFFFFFFFF
-            sel = pix[geo.sample_without_replacement(pix.shape[0], k, seed)]
-            pc = geo.pixels_to_camera_points(depth, sel, units, intrinsics.fx, intrinsics.fy,
-                                             intrinsics.cx, intrinsics.cy)
             T_net_cam = self._T_net_map @ T_map_cam
-            pts = geo.transform_points_f32(T_net_cam, pc)
-            # measured surface at full resolution: a voxel holding any return is never called free
+            # every return (network frame): the voxels holding any are never called free, their nearest
+            # nodes are measured; the net sees the seeded sample of them
             returns = geo.depth_points(depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
                                        T_net_cam)
+            pts = returns[geo.sample_without_replacement(pix.shape[0], k, seed)].astype(np.float32)
             self._tick("sample", t0)
             return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns)
 

@@ -126,26 +126,10 @@ def sample_without_replacement(n, k, seed):
 
 
 @njit(cache=True, nogil=True)
-def pixels_to_camera_points(depth, pixels, units_per_m, fx, fy, cx, cy):
-    """Camera optical points [k,3] float64 of flat pixel indices [k] (x right, y down, z forward)."""
-    H, W = depth.shape
-    k = pixels.shape[0]
-    out = np.empty((k, 3), np.float64)
-    scale = np.float32(units_per_m)
-    for i in range(k):
-        v = pixels[i] // W
-        u = pixels[i] - v * W
-        z = np.float64(np.float32(depth[v, u]) / scale)
-        out[i, 0] = (u - cx) * z / fx
-        out[i, 1] = (v - cy) * z / fy
-        out[i, 2] = z
-    return out
-
-
-@njit(cache=True, nogil=True)
 def depth_points(depth, pixels, units_per_m, fx, fy, cx, cy, T):
-    """Points [k,3] float64 of flat pixel indices [k], moved by T (4x4, camera optical -> target
-    frame): pixels_to_camera_points then transform_points_f64 in one pass (every return of a frame)."""
+    """Points [k,3] float64 of flat pixel indices [k] of a depth frame (pinhole: camera optical
+    x right, y down, z forward = depth / units_per_m), moved by T (4x4, camera optical -> target
+    frame; the identity gives camera points)."""
     W = depth.shape[1]
     out = np.empty((pixels.shape[0], 3), np.float64)
     scale = np.float32(units_per_m)

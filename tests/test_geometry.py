@@ -69,7 +69,7 @@ def test_depth_to_points_numpy_reference():
     z = depth.astype(np.float32) / np.float32(1000.0)
     mask = (z > np.float32(0.2)) & (z < np.float32(3.0))
     assert np.array_equal(pix, np.flatnonzero(mask.ravel()))
-    pc = G.pixels_to_camera_points(depth, pix, 1000.0, 50.0, 52.0, 31.5, 23.5)
+    pc = G.depth_points(depth, pix, 1000.0, 50.0, 52.0, 31.5, 23.5, np.eye(4))
     zz = z.ravel()[pix].astype(np.float64)
     ref = np.stack([(u - 31.5) * zz / 50.0, (v - 23.5) * zz / 52.0, zz], 1)
     assert np.allclose(pc, ref, rtol=0, atol=1e-12)
@@ -126,7 +126,7 @@ def test_golden_points_and_crops(golden):
         d = z[f"f{K}_depth_u16"]
         pix = G.valid_pixels(d, 1000.0, 0.0, 3.0)
         assert len(pix) == z[f"f{K}_n_points_full"]
-        pc = G.pixels_to_camera_points(d, pix[z[f"f{K}_sample_idx"]], 1000.0, 525.0, 525.0, 319.5, 239.5)
+        pc = G.depth_points(d, pix[z[f"f{K}_sample_idx"]], 1000.0, 525.0, 525.0, 319.5, 239.5, np.eye(4))
         assert np.allclose(pc, z[f"f{K}_points_cam"], atol=1e-6)
         P = z[f"f{K}_points_world"]
         keys, pidx, cidx, *_ = G.bin_points(P, z["scene_lb"].astype(np.float64), 1.0, 1.2, 0.05)
@@ -143,8 +143,8 @@ def test_golden_points_and_crops(golden):
 
 
 def test_depth_points_and_their_voxel_keys():
-    """depth_points == transform of pixels_to_camera_points; voxel_keys_of_points == numpy's unique
-    cube keys (also for points in random order, where its consecutive-key shortcut rarely applies)."""
+    """depth_points with a pose == the camera points moved by it; voxel_keys_of_points == numpy's
+    unique cube keys (also for points in random order, where its consecutive-key shortcut rarely applies)."""
     rng = np.random.default_rng(2)
     depth = rng.integers(300, 2900, (60, 80)).astype(np.uint16)
     from nbx_edge.frames import make_transform, quat_to_rotation
@@ -153,8 +153,8 @@ def test_depth_points_and_their_voxel_keys():
     origin = np.array([0.1, -0.3, 0.2])
     pix = G.valid_pixels(depth, 1000.0, 0.0, 3.0)
     pts = G.depth_points(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5, T)
-    pc = G.pixels_to_camera_points(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5)
-    assert np.array_equal(pts, G.transform_points_f64(T, pc))
+    pc = G.depth_points(depth, pix, 1000.0, 60.0, 60.0, 39.5, 29.5, np.eye(4))
+    assert np.allclose(pts, pc @ T[:3, :3].T + T[:3, 3], rtol=0, atol=1e-12)
     for p in (pts, pts[rng.permutation(len(pts))], pts.astype(np.float32)):
         for size in (0.5, 0.05):
             ijk = np.floor((p.astype(np.float64) - origin) / size).astype(np.int64)
