@@ -148,24 +148,26 @@ def measured_nodes(xyz, origin, spacing, n, table_keys, table_slots, dense, node
     m = 0
     last_key = np.int64(-1)
     d = -1
-    last = np.int64(-1)
+    p0 = p1 = p2 = np.int64(-(1 << 62))
     for i in range(xyz.shape[0]):
         g0 = np.int64(np.floor((np.float64(xyz[i, 0]) - origin[0]) * inv + 0.5))
         g1 = np.int64(np.floor((np.float64(xyz[i, 1]) - origin[1]) * inv + 0.5))
         g2 = np.int64(np.floor((np.float64(xyz[i, 2]) - origin[2]) * inv + 0.5))
+        if g0 == p0 and g1 == p1 and g2 == p2:  # neighbouring pixels mostly share a node
+            continue
+        p0, p1, p2 = g0, g1, g2
         v0, v1, v2 = g0 // n, g1 // n, g2 // n
         key = pack_key(v0, v1, v2)
-        if key != last_key:  # neighbouring points mostly share a voxel
+        if key != last_key:  # ... and a voxel
             s = hash_lookup(table_keys, table_slots, key)
             d = dense[s] if s >= 0 else -1
             last_key = key
         if d < 0:
             continue
         f = ((np.int64(d) * n + (g0 - v0 * n)) * n + (g1 - v1 * n)) * n + (g2 - v2 * n)
-        if f != last and not flat_hit[f]:
+        if not flat_hit[f]:
             out[m] = f
             m += 1
-            last = f
     return np.unique(out[:m])
 
 
