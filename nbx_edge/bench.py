@@ -165,7 +165,7 @@ def _free_segment_latencies(edge, free_points, rng, n: int) -> np.ndarray:
     node is checked, the slowest answer. Candidates start at known-free points [K,3] (map frame)."""
     if not len(free_points):
         return np.zeros(0)
-    a = free_points[rng.integers(0, len(free_points), 10 * n)]
+    a = free_points[rng.integers(0, len(free_points), 100 * n)]  # about 1% of them answer free on Redwood
     d = rng.normal(size=a.shape)
     segs = np.stack([a, a + d / np.linalg.norm(d, axis=1, keepdims=True)], 1)
     segs = segs[edge.is_free_batch(segs, radius=0.3)][:n]
