@@ -234,7 +234,8 @@ class Edge:
         with self._write_lock:
             return self._decode_dirty(0)
 
-    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None, encoded_slots=None, hit_nodes=None) -> int:
+    def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None, encoded_slots=None,
+                      hit_nodes=None) -> int:
         """Fusion + decoder on dirty voxels (into new buffers), then one publish under the lock."""
         cfg = self.config
         m = self.map
@@ -269,7 +270,8 @@ class Edge:
             t_over_2m = self._spacing / (cfg.query_size_m - cfg.voxel_size_m)
             grids = boundary.blend(geo.unpack_keys(m.dense_keys[grids_idx]), m.table_keys, m.table_slots, m.dense,
                                    m.has_raw, m.raw_ext, self._n, e, t_over_2m)
-        bm, vm = block_summary(grids, m.node_hit[grids_idx], m.nb) if grids is not None and len(grids_idx) else (None, None)
+        bm, vm = ((None, None) if grids is None or not len(grids_idx)
+                  else block_summary(grids, m.node_hit[grids_idx], m.nb))
         self._tick("blend_summary", t0)
         t0 = time.perf_counter()
         with self._query_lock:
@@ -434,7 +436,8 @@ class Edge:
         return {"slot_keys": m.slot_keys[:s].copy(), "qstate": m.qstate[:s].copy(), "hit": m.hit[:s].copy(),
                 "dense": m.dense[:s].copy(), "dense_keys": m.dense_keys[:d].copy(),
                 "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(), "dirty": m.dirty[:d].copy(),
-                "logits": m.logits[:d].copy(), "node_hit": m.node_hit[:d].copy(), "raw_ext": m.raw_ext[:d].copy(), "has_raw": m.has_raw[:d].copy()}
+                "logits": m.logits[:d].copy(), "node_hit": m.node_hit[:d].copy(), "raw_ext": m.raw_ext[:d].copy(),
+                "has_raw": m.has_raw[:d].copy()}
 
     def _restore(self, a: dict) -> None:
         from nbx_edge.mapfile import MapFileError
@@ -522,7 +525,6 @@ def _check_transform(name: str, T) -> np.ndarray:
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
     return np.ascontiguousarray(T)
-
 
 
 def _checked_radius(radius) -> float:

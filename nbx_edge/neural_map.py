@@ -16,8 +16,9 @@ Storage (numpy arrays, usable from numba):
 
 Tri-state (architecture.md §5, paper Sec. 3.3): a key not in the table is unknown; a voxel
 allocated as observed (crossed by sensor rays, no return) with N_v = 0 is free; a voxel whose cube
-held measured returns (any valid pixel of a frame, not only the sample) but that was never encoded (below the 5% threshold), or that is encoded but not yet
-decoded for the first time, stays unknown (conservative: measured surface is never called free);
+held measured returns (any valid pixel of a frame, not only the sample) but that was never encoded
+(below the 5% threshold), or that is encoded but not yet decoded for the first time, stays unknown
+(conservative: measured surface is never called free);
 a decoded voxel is free per node where P_occ < tau_occ and no measured return has that node as
 its nearest (``node_hit``, kept when EdgeConfig.measured_nodes_occupied), occupied elsewhere.
 
@@ -363,8 +364,8 @@ class NeuralMap:
 
     def bytes_per_encoded_voxel(self) -> int:
         """Storage of one encoded voxel (latent sum, count, flags, decoded grid, summaries)."""
-        return int(self.latent_sum[0].nbytes + self.logits[0].nbytes + self.node_hit[0].nbytes + self.block_max[0].nbytes
-                   + self.voxel_max[0].nbytes + 4 + 1 + 8)
+        return int(self.latent_sum[0].nbytes + self.logits[0].nbytes + self.node_hit[0].nbytes
+                   + self.block_max[0].nbytes + self.voxel_max[0].nbytes + 4 + 1 + 8)
 
     def nbytes(self) -> int:
         """Bytes in use (allocated slots and dense entries; table at its capacity)."""
