@@ -11,7 +11,9 @@ the 12^3 and 6^3 stages), `fusion`, `decoder` (latent -> feature volume), `decod
 coordinates -> the decoder's first-layer position term, one [32] vector per axis) and
 `decoder_mlp` (position term + sampled feature -> logit) graphs in fp32 and static INT8 (QDQ; the
 manifest's `graphs` maps each graph to its file per precision), and `manifest.json` with their
-sha256 and the configuration the nets assume. numba does the encoder's binning, per-cell pooling
+sha256 and the configuration the nets assume. The INT8 decoder also comes cut at its code-fed
+GroupNorms (`split_graphs`: parts run by onnxruntime, the norms between them by nbx_edge.code_norm);
+the whole graph is kept as their reference (Nets.load(split_norms=False)). numba does the encoder's binning, per-cell pooling
 and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping crops), the rest of the
 sparse 24^3 stage (rulebook, GroupNorm statistics, tap sums, maxpool) and, per chunk of queries,
 the decoder's trilinear feature sampling (align_corners, border, continuous index pn * 23)
@@ -37,6 +39,7 @@ from numba import njit
 
 from nbx_edge import cell_pooling as cp
 from nbx_edge import sparse_stage as ss
+from nbx_edge.code_norm import CODES_INPUT, CodeNorm
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
@@ -229,8 +232,10 @@ class Nets:
     """Encoder, fusion and decoder sessions of one model folder, created once and warmed up."""
 
     def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str, mlp_sessions=(),
-                 pointnet_sessions=()):
+                 pointnet_sessions=(), decoder_chain=None):
         self._s = sessions
+        # (part sessions, CodeNorms between them) of the cut INT8 decoder, or None: the whole graph
+        self._decoder_chain = decoder_chain
         # decoder_mlp and the PointNet blocks as several 1-thread sessions, one per worker over interleaved
         # chunks: their small row-wise GEMMs scale better across cores that way than with intra-op
         # threads (sync per node). pointnet_sessions: per worker, its sessions of POINTNET_GRAPHS
@@ -257,12 +262,14 @@ class Nets:
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
-             spinning: bool = False, optimization: str = "all", verify: bool = True) -> "Nets":
+             spinning: bool = False, optimization: str = "all", verify: bool = True,
+             split_norms: bool = True) -> "Nets":
         """Open `model_dir` (default: `default_model_dir()`), verify the manifest hashes, create and
         warm up the sessions. precision: "int8" (static QDQ) or "fp32"; threads: ORT intra-op threads
         (decoder_mlp and the PointNet blocks: that many 1-thread sessions over interleaved chunks instead);
         spinning: let idle ORT threads spin (lower latency, burns CPU); optimization: ORT graph
-        optimisation level "basic" | "extended" | "all"."""
+        optimisation level "basic" | "extended" | "all"; split_norms: run a decoder the manifest lists in
+        `split_graphs` as its parts with the norms in numba (False: its whole graph, the reference)."""
         import onnxruntime as ort
 
         if precision not in PRECISIONS:
@@ -286,8 +293,14 @@ class Nets:
             raise ModelError(f"{model_dir / MANIFEST_NAME}: no complete {precision!r} graph set {GRAPHS}: missing "
                              f"{missing} (precisions listed: {sorted(manifest['graphs'])}; a folder exported before "
                              f"this runtime's graph set: re-export it with tools/export/to_onnx.py)")
+        split = manifest.get("split_graphs", {}).get(precision, {}).get("decoder") if split_norms else None
+        if split is not None and (not isinstance(split, dict) or not isinstance(split.get("parts"), list)
+                                  or not isinstance(split.get("norms"), list)
+                                  or len(split["parts"]) != len(split["norms"]) + 1):
+            raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder must be "
+                             f"{{parts: [K+1 files], norms: [K specs]}}, got {split!r:.200}")
         if verify:
-            verify_files(model_dir, manifest, [files[g] for g in GRAPHS])
+            verify_files(model_dir, manifest, [files[g] for g in GRAPHS] + (split["parts"] if split else []))
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
@@ -307,8 +320,18 @@ class Nets:
         so.intra_op_num_threads = 1
         workers = [{g: session(g) for g in row_graphs} for _ in range(int(threads))]
         sessions.update(workers[0])
+        chain = None
+        if split is not None:
+            so.intra_op_num_threads = int(threads)
+            try:
+                norms = [CodeNorm.from_spec(n) for n in split["norms"]]
+            except (KeyError, TypeError, ValueError) as e:
+                raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: bad norm ({e})") from e
+            parts = [ort.InferenceSession(str(model_dir / f), so, providers=["CPUExecutionProvider"])
+                     for f in split["parts"]]
+            chain = (parts, norms)
         nets = cls(sessions, manifest, model_dir, precision, [w["decoder_mlp"] for w in workers],
-                   [[w[g] for g in POINTNET_GRAPHS] for w in workers])
+                   [[w[g] for g in POINTNET_GRAPHS] for w in workers], chain)
         nets._warm_up()
         return nets
 
@@ -461,7 +484,19 @@ class Nets:
         """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24] (a view of the graph's
         channel-last [B,24,24,24,32]; decoding reads that output directly)."""
         z = _f32("latents", latents, self.latent_shape, 5)
-        return self._s["decoder"].run(None, {"latents": z})[0].transpose(0, 4, 1, 2, 3)
+        return self._volume_cl(z).transpose(0, 4, 1, 2, 3)
+
+    def _volume_cl(self, z: np.ndarray) -> np.ndarray:
+        """Validated latents [B,128,6,6,6] -> channel-last feature volumes [B,24,24,24,32]: the decoder
+        graph, or its parts with the code norms between them (split across the row workers' threads)."""
+        if self._decoder_chain is None:
+            return self._s["decoder"].run(None, {"latents": z})[0]
+        parts, norms = self._decoder_chain
+        x = parts[0].run(None, {"latents": z})[0]
+        workers = len(self._pn_s)
+        for norm, part in zip(norms, parts[1:]):
+            x = part.run(None, {CODES_INPUT: norm(x, lambda work: self._run_workers(workers, work))})[0]
+        return x
 
     def _axis_terms(self, coords: np.ndarray) -> np.ndarray:
         """coords [K,3] world -> [K,3,32] first-layer position terms T_a(coords[:, a]) per axis a."""
@@ -487,7 +522,7 @@ class Nets:
         numba kernel writing the chunk's sampled features and position terms) and decoder_mlp on them.
         Each 1-thread MLP session has a worker over interleaved chunks, so that one chunk's sampling
         overlaps another's MLP."""
-        volume_cl = self._s["decoder"].run(None, {"latents": z})[0]          # [B,24,24,24,32]
+        volume_cl = self._volume_cl(z)                                       # [B,24,24,24,32]
         ext = hi - lo
         total = lo.shape[0] * n_queries
         out = np.empty(total, np.float32)

@@ -3,8 +3,9 @@
     python tools/export/to_onnx.py --backbone CKPT --fusion CKPT --out DIR [--calib FRAMES] [--tau-occ 0.05]
 
 Writes encoder_block0..4/encoder_conv24_1,2/encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32)
-and `.int8.onnx` (QDQ, calibrated on real crops built from depth frames), and `manifest.json` (see
-nbx_edge/nets.py for the graphs).
+and `.int8.onnx` (QDQ, calibrated on real crops built from depth frames), the INT8 decoder also cut at
+its code-fed GroupNorms (`decoder.int8.part0..3.onnx`, tools/export/norm_split.py: the runtime runs
+those norms in numba), and `manifest.json` (see nbx_edge/nets.py for the graphs).
 """
 
 from __future__ import annotations
@@ -258,17 +259,18 @@ def _norm_on_codes(graph) -> int:
     return changed
 
 
-def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict) -> dict:
-    files = {}
-    for p in precisions:
-        for name in _files(p).values():
-            if name in files:
-                continue
-            files[name] = {"sha256": rt.sha256_of(out_dir / name), "bytes": (out_dir / name).stat().st_size}
+def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict, splits: dict | None = None) -> dict:
+    """manifest.json: config, graph files per precision, the INT8 graphs cut at code-fed norms
+    (`split_graphs`: {"int8": {graph: {"parts", "norms"}}}), sha256 of every file, `extra`."""
+    names = [n for p in precisions for n in _files(p).values()]
+    names += [n for spec in (splits or {}).values() for n in spec["parts"]]
+    files = {n: {"sha256": rt.sha256_of(out_dir / n), "bytes": (out_dir / n).stat().st_size} for n in dict.fromkeys(names)}
     manifest = {"format_version": rt.FORMAT_VERSION, "opset": OPSET,
                 "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "config": dict(CONFIG, tau_occ=tau_occ),
                 "graphs": {p: _files(p) for p in precisions}, "files": files, **extra}
+    if splits:
+        manifest["split_graphs"] = {"int8": splits}
     (out_dir / rt.MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 
@@ -340,16 +342,24 @@ def _quiet_root_logger():
         logger.setLevel(level)
 
 
-def _quantize(nets_torch: tuple, out_dir: Path, feeds: dict, progress: bool) -> None:
-    """`<graph>.int8.onnx` for the graphs with QUANT_OPS, quantized from their exact_norm=False fp32 form."""
+def _quantize(nets_torch: tuple, out_dir: Path, feeds: dict, progress: bool) -> dict:
+    """`<graph>.int8.onnx` for the graphs with QUANT_OPS, quantized from their exact_norm=False fp32 form;
+    returns {graph: split spec} for those cut at code-fed norms (`norm_split`; the parts are written too)."""
     import onnxruntime as ort
+
+    from tools.export.norm_split import split_at_code_norms
 
     ort.set_default_logger_severity(3)     # quiet the calibration sessions' warnings
     graphs = [g for g in rt.GRAPHS if QUANT_OPS[g]]
+    splits = {}
     with tempfile.TemporaryDirectory() as src:
         _export_fp32(*nets_torch, Path(src), exact_norm=False, only=graphs)
         for g in graphs:
             _quantize_one(Path(src) / f"{g}.onnx", out_dir / f"{g}.int8.onnx", g, feeds[g], progress)
+            spec = split_at_code_norms(out_dir / f"{g}.int8.onnx", out_dir, f"{g}.int8")
+            if spec is not None:
+                splits[g] = spec
+    return splits
 
 
 def _quantize_one(src: Path, dst: Path, g: str, feeds: list, progress: bool) -> None:
@@ -448,8 +458,8 @@ def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, 
     if not int8:
         return _write_manifest(out_dir, ["fp32"], tau_occ, extra)
 
-    _quantize((encoder, decoder, fusion_net), out_dir, _calibration_feeds(fp32, cal), progress)
-    _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
+    splits = _quantize((encoder, decoder, fusion_net), out_dir, _calibration_feeds(fp32, cal), progress)
+    _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra, splits)
     q8 = rt.Nets.load(out_dir, "int8", threads=threads)
     extra["int8"] = {"quantization": {"format": "QDQ", "activations": "uint8 asymmetric", "weights":
                                       "int8 symmetric per channel", "ops": QUANT_OPS,
@@ -460,7 +470,7 @@ def export_models(backbone, fusion, out_dir, calib=None, tau_occ: float = 0.05, 
                                                   "(FusionResidualGraph)"},
                      "calibration": {"source": desc, "n_frames": len(cal), "n_crops": sum(len(f.crop_lo) for f in cal)},
                      "agreement": int8_agreement(fp32, q8, held_out, tau_occ)}
-    return _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra)
+    return _write_manifest(out_dir, ["fp32", "int8"], tau_occ, extra, splits)
 
 
 def _cli():

@@ -1,0 +1,106 @@
+"""GroupNorm on uint8 codes (nbx_edge.code_norm) and the INT8 decoder cut at those norms
+(tools/export/norm_split.py, Nets' decoder chain) against the whole graph."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from nbx_edge import nets as rt
+from nbx_edge.code_norm import CodeNorm
+
+
+def _spec(c=16, groups=4, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"groups": groups, "weight": (1 + 0.3 * rng.standard_normal(c)).tolist(),
+            "bias": (0.2 * rng.standard_normal(c)).tolist(), "eps_codes": 1e-3, "scale_out": 0.05,
+            "zero_point_out": 20}
+
+
+def _reference(codes, spec):
+    """float64 GroupNorm of the codes (channels last), then uint8 quantization."""
+    b, c, g = codes.shape[0], codes.shape[-1], spec["groups"]
+    x = codes.astype(np.float64).reshape(b, -1, g, c // g)
+    mean = x.mean(axis=(1, 3), keepdims=True)
+    var = x.var(axis=(1, 3), keepdims=True)
+    y = (x - mean) / np.sqrt(var + spec["eps_codes"])
+    y = y.reshape(b, -1, c) * np.asarray(spec["weight"]) + np.asarray(spec["bias"])
+    q = np.clip(np.rint(y / spec["scale_out"]) + spec["zero_point_out"], 0, 255)
+    return q.astype(np.uint8).reshape(codes.shape)
+
+
+def test_code_norm_matches_float64_reference():
+    rng = np.random.default_rng(1)
+    codes = rng.integers(0, 90, (3, 6, 5, 4, 16)).astype(np.uint8)
+    codes[1] = 7                                   # a constant crop: variance 0, eps keeps it finite
+    spec = _spec()
+    got, want = CodeNorm.from_spec(spec)(codes), _reference(codes, spec)
+    assert got.dtype == np.uint8 and got.shape == codes.shape
+    diff = np.abs(got.astype(int) - want.astype(int))
+    assert diff.max() <= 1 and np.mean(diff == 0) > 0.999, (diff.max(), np.mean(diff == 0))
+    hot = CodeNorm.from_spec(dict(spec, scale_out=0.002))(codes)  # large outputs saturate at 0 and 255
+    assert (hot == 255).any() and (hot == 0).any()
+    assert np.array_equal(hot, _reference(codes, dict(spec, scale_out=0.002)))
+
+
+def test_code_norm_workers_give_the_same_codes():
+    codes = np.random.default_rng(2).integers(0, 255, (5, 4, 4, 4, 16)).astype(np.uint8)
+    norm = CodeNorm.from_spec(_spec())
+    with ThreadPoolExecutor(2) as pool:
+        def run(work):
+            for f in [pool.submit(work, i, 2) for i in range(2)]:
+                f.result()
+        assert np.array_equal(norm(codes, run), norm(codes))
+
+
+def test_code_norm_refuses_bad_specs_and_inputs():
+    with pytest.raises(ValueError, match="multiple of groups=3"):
+        CodeNorm.from_spec(_spec(groups=3))
+    with pytest.raises(ValueError, match="scale_out > 0"):
+        CodeNorm.from_spec(dict(_spec(), scale_out=0.0))
+    norm = CodeNorm.from_spec(_spec())
+    with pytest.raises(ValueError, match=r"expected uint8 \[B,D,H,W,16\], got float32"):
+        norm(np.zeros((1, 2, 2, 2, 16), np.float32))
+    with pytest.raises(ValueError, match=r"got uint8 \(1, 2, 2, 2, 8\)"):
+        norm(np.zeros((1, 2, 2, 2, 8), np.uint8))
+
+
+def test_split_decoder_equals_whole_graph(random_models_dir):
+    """The export cuts the INT8 decoder at its 3 code-fed norms; the parts with the numba norms give the
+    whole graph's feature volumes bit for bit, and decoded logits through Nets are identical."""
+    m = json.loads((random_models_dir / "manifest.json").read_text())
+    split = m["split_graphs"]["int8"]["decoder"]
+    assert len(split["parts"]) == 4 and len(split["norms"]) == 3
+    for f in split["parts"]:
+        assert m["files"][f]["sha256"] == rt.sha256_of(random_models_dir / f)
+    whole = rt.Nets.load(random_models_dir, "int8", split_norms=False)
+    cut = rt.Nets.load(random_models_dir, "int8")
+    assert whole._decoder_chain is None and cut._decoder_chain is not None
+    rng = np.random.default_rng(3)
+    z = (0.5 * rng.standard_normal((3, 128, 6, 6, 6))).astype(np.float32)
+    assert np.array_equal(whole.feature_volume(z), cut.feature_volume(z))
+    lo = np.zeros((3, 3), np.float32)
+    assert np.array_equal(whole.decode_grid(z, lo, lo + 1.2, lo + 0.1, n=9), cut.decode_grid(z, lo, lo + 1.2, lo + 0.1, n=9))
+    assert rt.Nets.load(random_models_dir, "fp32")._decoder_chain is None     # fp32 has no split
+
+
+def test_split_decoder_files_are_verified(random_models_dir, tmp_path):
+    d = tmp_path / "m"
+    shutil.copytree(random_models_dir, d)
+    with open(d / "decoder.int8.part2.onnx", "r+b") as f:
+        f.seek(50)
+        byte = f.read(1)
+        f.seek(50)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    with pytest.raises(rt.ModelError, match=r"decoder\.int8\.part2\.onnx: sha256 mismatch"):
+        rt.Nets.load(d, "int8")
+    rt.Nets.load(d, "int8", split_norms=False)          # the whole graph does not read the parts
+    m = json.loads((d / "manifest.json").read_text())
+    m["split_graphs"]["int8"]["decoder"]["norms"].pop()
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(rt.ModelError, match=r"split_graphs\.int8\.decoder must be \{parts: \[K\+1 files\]"):
+        rt.Nets.load(d, "int8", verify=False)
