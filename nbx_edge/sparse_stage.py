@@ -204,37 +204,45 @@ def _norm_table(h, row_crop, n_active, n_bg, groups, eps):
     c = h.shape[1]
     cg = c // groups
     n = float(N_CELLS * cg)
+    # loops over (group, channel in group) instead of ch // cg: the same additions in the same order,
+    # without an integer division per element
     mean = np.zeros((n_crops, groups), np.float64)
     for r in range(n_active):
         b = row_crop[r]
-        for ch in range(c):
-            mean[b, ch // cg] += h[r, ch]
+        for g in range(groups):
+            for j in range(g * cg, (g + 1) * cg):
+                mean[b, g] += h[r, j]
     for b in range(n_crops):
         for v in range(nv):
             r = n_active + b * nv + v
             w = n_bg[b, v]
-            for ch in range(c):
-                mean[b, ch // cg] += w * h[r, ch]
+            for g in range(groups):
+                for j in range(g * cg, (g + 1) * cg):
+                    mean[b, g] += w * h[r, j]
     mean /= n
     var = np.zeros((n_crops, groups), np.float64)
     for r in range(n_active):
         b = row_crop[r]
-        for ch in range(c):
-            d = h[r, ch] - mean[b, ch // cg]
-            var[b, ch // cg] += d * d
+        for g in range(groups):
+            for j in range(g * cg, (g + 1) * cg):
+                d = h[r, j] - mean[b, g]
+                var[b, g] += d * d
     for b in range(n_crops):
         for v in range(nv):
             r = n_active + b * nv + v
             w = n_bg[b, v]
-            for ch in range(c):
-                d = h[r, ch] - mean[b, ch // cg]
-                var[b, ch // cg] += w * d * d
+            for g in range(groups):
+                for j in range(g * cg, (g + 1) * cg):
+                    d = h[r, j] - mean[b, g]
+                    var[b, g] += w * d * d
     inv = 1.0 / np.sqrt(var / n + eps)
     out = np.empty((h.shape[0] + 1, c + 1), np.float32)
     for r in range(h.shape[0]):
         b = row_crop[r] if r < n_active else (r - n_active) // nv
-        for ch in range(c):
-            out[r, ch] = (h[r, ch] - mean[b, ch // cg]) * inv[b, ch // cg]
+        for g in range(groups):
+            m, s = mean[b, g], inv[b, g]
+            for j in range(g * cg, (g + 1) * cg):
+                out[r, j] = (h[r, j] - m) * s
         out[r, c] = 1.0
     for ch in range(c + 1):
         out[h.shape[0], ch] = 0.0
