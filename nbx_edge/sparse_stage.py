@@ -17,9 +17,11 @@ with W'_k = [W_k gamma | W_k beta] and [z, 1] := 0 out of bounds (the zero paddi
 - MaxPool reads each child's active row or its class's background row.
 
 Where the work runs: the GEMM in onnxruntime (`encoder_conv24_{1,2}`: table [T, 33] = rows [z, 1]
--> taps [T, 27*32] = table @ [W'_0 .. W'_26], the products of every table row with every tap),
-numba the rest: rulebook, statistics, the tap sum out(o) = relu(sum_k taps[row(o+k), k]) and the
-maxpool. (Multiplying the T table rows instead of an im2col of the R > T output rows: 1.9-3.6x
+-> taps [27, T, 32], taps[k] = table @ W'_k, the products of every table row with every tap),
+numba the rest: rulebook, statistics, the tap sum out(o) = relu(sum_k taps[k, row(o+k)]) and the
+maxpool. Tap-major taps: consecutive output cells read consecutive rows of each tap's plane (27
+sequential streams; rows of [T, 27*32] are 3.5 KB apart, one page each); folders exported before
+(taps [T, 27*32]) are read through a [27, T, 32] view, the same floats. (Multiplying the T table rows instead of an im2col of the R > T output rows: 1.9-3.6x
 fewer MACs and no [R, 864] gather; about 5x faster here.)
 
 Rows of a conv's output: the crops' active cells (crop-major, cells ascending), then per crop its
@@ -44,7 +46,7 @@ N_CLASS2 = 125           # conv2 background classes (5 per axis)
 GROUPS = 8
 EPS = 1e-5
 
-TableGemm = Callable[[np.ndarray], np.ndarray]              # table [T, 33] -> taps [T, 27*32]
+TableGemm = Callable[[np.ndarray], np.ndarray]              # table [T, 33] -> taps [27, T, 32]
 
 
 @njit(cache=True)
@@ -251,8 +253,8 @@ def _norm_table(h, row_crop, n_active, n_bg, groups, eps):
 
 @njit(cache=True)
 def _tap_sum(taps, idx):
-    """out[r] = relu(sum_k taps[idx[r, k], k*C:(k+1)*C]) -> [R, C] (taps [T, 27*C])."""
-    c = taps.shape[1] // idx.shape[1]
+    """out[r] = relu(sum_k taps[k, idx[r, k]]) -> [R, C] (taps [27, T, C])."""
+    c = taps.shape[2]
     out = np.empty((idx.shape[0], c), np.float32)
     acc = np.empty(c, np.float32)
     for r in range(idx.shape[0]):
@@ -260,12 +262,18 @@ def _tap_sum(taps, idx):
             acc[ch] = 0.0
         for k in range(idx.shape[1]):
             src = idx[r, k]
-            o = k * c
             for ch in range(c):
-                acc[ch] += taps[src, o + ch]
+                acc[ch] += taps[k, src, ch]
         for ch in range(c):
             out[r, ch] = max(acc[ch], np.float32(0.0))
     return out
+
+
+def _tap_major(taps: np.ndarray) -> np.ndarray:
+    """A table GEMM's output as [27, T, C]: as is, or a view of a legacy [T, 27*C]."""
+    if taps.ndim == 2:
+        return taps.reshape(taps.shape[0], TAPS, -1).transpose(1, 0, 2)
+    return taps
 
 
 @njit(cache=True)
@@ -317,10 +325,10 @@ def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm
     if x.ndim != 2 or x.shape[0] != keys.shape[0]:
         raise ValueError(f"x: expected [{keys.shape[0]}, C] (one row per key), got {x.shape}")
     book = rulebook(keys, n_crops)
-    h1 = _tap_sum(np.ascontiguousarray(gemm1(input_table(keys, x, n_crops))), book.idx1)
+    h1 = _tap_sum(_tap_major(gemm1(input_table(keys, x, n_crops))), book.idx1)
     r1 = book.cells1.shape[0]
     t2 = _norm_table(h1, book.cells1 // N_CELLS, r1, book.n_bg1, GROUPS, EPS)
-    h2 = _tap_sum(np.ascontiguousarray(gemm2(t2)), book.idx2)
+    h2 = _tap_sum(_tap_major(gemm2(t2)), book.idx2)
     return _maxpool(h2, book.map2, book.cells2.shape[0], n_crops)
 
 

@@ -67,6 +67,10 @@ def test_sparse_stage_equals_dense_torch_on_edge_cases(encoder):
         k1, x1 = ss.active_cells(grid[b:b + 1])
         one = ss.pooled_stage(k1, x1, 1, *_torch_gemms(encoder))
         np.testing.assert_allclose(one[0], got[b], rtol=0, atol=1e-6 * max(1.0, np.abs(got[b]).max()))
+    # a folder exported before the tap-major GEMMs (taps [T, 27*32]) gives the same floats
+    legacy = [lambda t, f=f: np.ascontiguousarray(f(t).transpose(1, 0, 2).reshape(t.shape[0], -1))
+              for f in _torch_gemms(encoder)]
+    assert np.array_equal(ss.pooled_stage(keys, x, len(grid), *legacy), got)
 
 
 def test_rulebook_dilations_and_background_counts():

@@ -5,7 +5,7 @@
 | encoder_block0.onnx | points [P,3] f32 world | net [P,32] (fc_pos on the pos-enc, ResNet block 0) |
 | encoder_block{1..3}.onnx | x [R,64] = [net, max of net over the row's cell] | net [R,32] |
 | encoder_block4.onnx | x [R,64] | features [R,32] (block 4, fc_c) |
-| encoder_conv24_{1,2}.onnx | table [T,33] (GroupNorm-normalised rows [z, 1] of the 24^3 stage, nbx_edge.sparse_stage) | taps [T,27*32] (each row times each tap's weight, gamma/beta folded in) |
+| encoder_conv24_{1,2}.onnx | table [T,33] (GroupNorm-normalised rows [z, 1] of the 24^3 stage, nbx_edge.sparse_stage) | taps [27,T,32] (each row times each tap's weight, gamma/beta folded in; tap-major) |
 | encoder.onnx | pooled [B,32,12,12,12] (the 24^3 stage + maxpool, [C,z,y,x]) | latents [B,128,6,6,6] (12^3 and 6^3 stages) |
 | fusion.onnx | latent_mean [B,128,6,6,6] | latents [B,128,6,6,6] |
 | decoder.onnx | latents [B,128,6,6,6] | volume [B,24,24,24,32] (channel-last: [z,y,x,C]) |
@@ -147,7 +147,7 @@ class PointNetBlockGraph(nn.Module):
 class SparseConv24Graph(nn.Module):
     """The GEMM of one GroupNorm -> Conv3d 3^3 (pad 1, no bias) of the encoder's 24^3 stage, run on
     the value table of nbx_edge.sparse_stage: table [T, 33] (rows [z, 1], z = GroupNorm's
-    (x - m) / s; the zero row for out of bounds) -> taps [T, 27*32] = table @ [W'_0 .. W'_26],
+    (x - m) / s; the zero row for out of bounds) -> taps [27, T, 32], taps[k] = table @ W'_k,
     W'_k = [W_k diag(gamma) ; (W_k beta)^T] [33, 32] (gamma, beta folded in, float64 then float32;
     tap k = 9 kz + 3 ky + kx). The runtime sums each output cell's 27 taps and applies the ReLU."""
 
@@ -157,11 +157,11 @@ class SparseConv24Graph(nn.Module):
         wg = w * gn.weight.detach().double().reshape(1, -1, 1, 1, 1)
         wb = torch.einsum("oizyx,i->ozyx", w, gn.bias.detach().double())
         w_ext = torch.cat([wg, wb[:, None]], 1)                                    # [Co, Ci + 1, 3, 3, 3]
-        self.weight = nn.Parameter(w_ext.permute(1, 2, 3, 4, 0).reshape(w.shape[1] + 1, -1).float().contiguous(),
-                                   requires_grad=False)
+        self.weight = nn.Parameter(w_ext.permute(2, 3, 4, 1, 0).reshape(27, w.shape[1] + 1, -1).float().contiguous(),
+                                   requires_grad=False)                          # [27, Ci + 1, Co]
 
     def forward(self, table):
-        return table @ self.weight
+        return torch.matmul(table, self.weight)                                   # [27, T, Co]
 
 
 class EncoderLowResGraph(nn.Module):
@@ -382,7 +382,7 @@ def graph_specs(encoder: nt.Encoder, decoder: nt.Decoder, fusion: nt.FusionNet, 
     return {
         **specs,
         **{name: (SparseConv24Graph(getattr(stage24, f"SingleConv{i}")), (torch.randn(k, nt.C_DIM + 1, generator=g),),
-                  ["table"], ["taps"], {"table": {0: "t"}, "taps": {0: "t"}})
+                  ["table"], ["taps"], {"table": {0: "t"}, "taps": {1: "t"}})
            for i, name in enumerate(CONV24_GRAPHS, start=1)},
         "encoder": (EncoderLowResGraph(encoder, exact_norm),
                     (torch.randn(b, nt.C_DIM, nt.GRID // 2, nt.GRID // 2, nt.GRID // 2, generator=g).relu(),),
