@@ -7,6 +7,9 @@ passes over the volume (Cast, squares, means, scale, shift, Transpose, QuantizeL
 cuts the graph there (tools/export/norm_split.py) and each norm runs here as two passes over the
 codes: exact integer statistics per channel, then per (crop, channel) the affine map
 q_out = clip(rint((q a + b) / s_out) + zp_out, 0, 255). Volumes stay channel-last [B, D, H, W, C].
+The statistics are exact (int64) where onnxruntime's chain sums squares in float32, so the codes
+match the whole graph's but at rounding near-ties (on a Redwood batch of 7 fused latents: 1 code of
+774k differed, by 1).
 """
 
 from __future__ import annotations

@@ -10,7 +10,9 @@ on a writer lock); any number of threads may query (``occupancy``/``is_free``/``
 ``ray_ranges``) at any time. Encoding and decoding run outside the query lock (onnxruntime and the
 numba kernels release the GIL); each frame's result is published under a short lock, so queries
 never wait for a frame and always see the last complete state. ``set_tau_occ`` may be called from
-any thread (it swaps the threshold under the query lock).
+any thread (it swaps the threshold under the query lock). Within a frame, one helper thread runs the
+ray carving beside the binning and the measured-node search beside the encoder (pure nogil
+kernels; the writer collects them before anything they read changes).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import math
 import threading
 import time
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +70,7 @@ class Edge:
         self._n = self.config.queries_per_axis
         self.map = NeuralMap(self._n, band_nodes=boundary.band_nodes(self.config))
         self._write_lock = threading.RLock()
+        self._helper = ThreadPoolExecutor(1, thread_name_prefix="nbx-front")   # see the module docstring
         self._frames = 0
         self._points = 0
         self._voxels_encoded_total = 0
@@ -169,12 +173,15 @@ class Edge:
             if span.max() >= geo.MAX_INDEX - 2:
                 raise ValueError("points lie outside the voxel lattice's range (|index| < 2^20 voxels "
                                  "from lattice_origin_net_m)")
-        keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
-                                                        cfg.input_size_m, cfg.voxel_update_threshold)
-        returns = pts if returns is None else returns
-        hit_keys = geo.voxel_keys_of_points(returns, self._origin, cfg.voxel_size_m)
-        carve_keys = (geo.carve_rays(pts, sensor_net, self._origin, cfg.voxel_size_m, MAX_VOXELS_PER_RAY)
-                      if cfg.carve_free_space and pts.shape[0] else np.empty(0, np.int64))
+        carve = (self._helper.submit(geo.carve_rays, pts, sensor_net, self._origin, cfg.voxel_size_m,
+                                     MAX_VOXELS_PER_RAY) if cfg.carve_free_space and pts.shape[0] else None)
+        try:
+            keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
+                                                            cfg.input_size_m, cfg.voxel_update_threshold)
+            returns = pts if returns is None else returns
+            hit_keys = geo.voxel_keys_of_points(returns, self._origin, cfg.voxel_size_m)
+        finally:
+            carve_keys = carve.result() if carve is not None else np.empty(0, np.int64)
         self._tick("bin", t0)
         t0 = time.perf_counter()
         with self._query_lock:
@@ -183,18 +190,24 @@ class Edge:
             carve_slots = self.map.allocate(carve_keys)
             dense = self.map.allocate_dense(enc_slots)
         self._tick("allocate", t0)
-        t0 = time.perf_counter()
         m = self.map  # read without the query lock: only this (writer) thread mutates it
-        hit_nodes = (nm.measured_nodes(returns, self._origin, self._spacing, self._n, m.table_keys, m.table_slots,
-                                       m.dense, m.node_hit) if cfg.measured_nodes_occupied else None)
-        self._tick("measure", t0)
-        if keys.shape[0]:
-            t0 = time.perf_counter()
-            _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m,
-                                              cfg.input_size_m)
-            latents = self.nets.encode(np.ascontiguousarray(pts[pidx]), cidx, ilo, ihi)
-            self.map.accumulate(dense, np.asarray(latents, np.float32))
-            self._tick("encode", t0)
+        # the measured-node search reads the map's hash table, dense index and node_hit, which neither the
+        # encoder nor accumulate touch: it runs beside them and is collected before the decode
+        measure = (self._helper.submit(_timed, nm.measured_nodes, returns, self._origin, self._spacing, self._n,
+                                       m.table_keys, m.table_slots, m.dense, m.node_hit)
+                   if cfg.measured_nodes_occupied else None)
+        try:
+            if keys.shape[0]:
+                t0 = time.perf_counter()
+                _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m,
+                                                  cfg.input_size_m)
+                latents = self.nets.encode(np.ascontiguousarray(pts[pidx]), cidx, ilo, ihi)
+                self.map.accumulate(dense, np.asarray(latents, np.float32))
+                self._tick("encode", t0)
+        finally:
+            hit_nodes, measure_s = measure.result() if measure is not None else (None, 0.0)
+        self._time_s["measure"] += measure_s
+        self._time_n["measure"] += 1
         decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame, hit_slots=hit_slots,
                                      observed_slots=carve_slots, encoded_slots=enc_slots, hit_nodes=hit_nodes)
         self._evict(sensor_net)
@@ -508,6 +521,12 @@ class Edge:
     def _tick(self, stage: str, t0: float) -> None:
         self._time_s[stage] += time.perf_counter() - t0
         self._time_n[stage] += 1
+
+
+def _timed(fn, *args):
+    """(fn(*args), its wall seconds): for a helper-thread stage, ticked by the writer."""
+    t0 = time.perf_counter()
+    return fn(*args), time.perf_counter() - t0
 
 
 def _check_points(name: str, points) -> np.ndarray:
