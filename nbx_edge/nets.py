@@ -382,7 +382,8 @@ class Nets:
         return self._pooled(*ss.active_cells(g), g.shape[0])
 
     def _pooled(self, keys, x, n_crops: int) -> np.ndarray:
-        return ss.pooled_stage(keys, x, n_crops, *self._conv24)
+        return ss.pooled_stage(keys, x, n_crops, *self._conv24,
+                               run_workers=lambda work: self._run_workers(len(self._pn_s), work))
 
     @staticmethod
     def _encoder_inputs(points, crop_index, crop_lo, crop_hi):

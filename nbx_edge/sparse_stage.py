@@ -47,6 +47,8 @@ GROUPS = 8
 EPS = 1e-5
 
 TableGemm = Callable[[np.ndarray], np.ndarray]              # table [T, 33] -> taps [27, T, 32]
+# run_workers(work): work(i, workers) for every worker i in parallel, returning when all have
+RunWorkers = Callable[[Callable[[int, int], None]], None]
 
 
 @njit(cache=True)
@@ -251,13 +253,12 @@ def _norm_table(h, row_crop, n_active, n_bg, groups, eps):
     return out
 
 
-@njit(cache=True)
-def _tap_sum(taps, idx):
-    """out[r] = relu(sum_k taps[k, idx[r, k]]) -> [R, C] (taps [27, T, C])."""
+@njit(cache=True, nogil=True)
+def _tap_sum_rows(taps, idx, out, r0, r1):
+    """out[r] = relu(sum_k taps[k, idx[r, k]]) for rows r0..r1-1 (taps [27, T, C], out [R, C])."""
     c = taps.shape[2]
-    out = np.empty((idx.shape[0], c), np.float32)
     acc = np.empty(c, np.float32)
-    for r in range(idx.shape[0]):
+    for r in range(r0, r1):
         for ch in range(c):
             acc[ch] = 0.0
         for k in range(idx.shape[1]):
@@ -266,6 +267,21 @@ def _tap_sum(taps, idx):
                 acc[ch] += taps[k, src, ch]
         for ch in range(c):
             out[r, ch] = max(acc[ch], np.float32(0.0))
+
+
+def _tap_sum(taps, idx, run_workers: RunWorkers | None = None) -> np.ndarray:
+    """[R, C] tap sums of taps [27, T, C] (`_tap_sum_rows`), in contiguous row blocks over run_workers'
+    workers (independent rows: the same floats as one call)."""
+    out = np.empty((idx.shape[0], taps.shape[2]), np.float32)
+    n = idx.shape[0]
+
+    def work(i, workers):
+        _tap_sum_rows(taps, idx, out, n * i // workers, n * (i + 1) // workers)
+
+    if run_workers is None:
+        work(0, 1)
+    else:
+        run_workers(work)
     return out
 
 
@@ -317,18 +333,20 @@ def input_table(keys: np.ndarray, x: np.ndarray, n_crops: int, eps: float = EPS)
     return _norm_table(h, crop, keys.shape[0], n_bg, GROUPS, eps)
 
 
-def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm, gemm2: TableGemm) -> np.ndarray:
+def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm, gemm2: TableGemm,
+                 run_workers: RunWorkers | None = None) -> np.ndarray:
     """keys [K] int64 (b * 24^3 + cell, distinct), x [K, 32] their grid values (every other cell 0)
-    -> maxpool(stage24(grid)) [B, 32, 12, 12, 12]. gemm1/gemm2 run `encoder_conv24_{1,2}`."""
+    -> maxpool(stage24(grid)) [B, 32, 12, 12, 12]. gemm1/gemm2 run `encoder_conv24_{1,2}`;
+    run_workers (None: serial) splits the tap sums."""
     keys = np.ascontiguousarray(keys, np.int64)
     x = np.ascontiguousarray(x, np.float32)
     if x.ndim != 2 or x.shape[0] != keys.shape[0]:
         raise ValueError(f"x: expected [{keys.shape[0]}, C] (one row per key), got {x.shape}")
     book = rulebook(keys, n_crops)
-    h1 = _tap_sum(_tap_major(gemm1(input_table(keys, x, n_crops))), book.idx1)
+    h1 = _tap_sum(_tap_major(gemm1(input_table(keys, x, n_crops))), book.idx1, run_workers)
     r1 = book.cells1.shape[0]
     t2 = _norm_table(h1, book.cells1 // N_CELLS, r1, book.n_bg1, GROUPS, EPS)
-    h2 = _tap_sum(_tap_major(gemm2(t2)), book.idx2)
+    h2 = _tap_sum(_tap_major(gemm2(t2)), book.idx2, run_workers)
     return _maxpool(h2, book.map2, book.cells2.shape[0], n_crops)
 
 
