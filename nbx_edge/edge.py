@@ -71,6 +71,7 @@ class Edge:
         self.map = NeuralMap(self._n, band_nodes=boundary.band_nodes(self.config))
         self._write_lock = threading.RLock()
         self._helper = ThreadPoolExecutor(1, thread_name_prefix="nbx-front")   # see the module docstring
+        self._returns_buf = np.empty((0, 3), np.float64)   # integrate's per-frame returns (writer only)
         self._frames = 0
         self._points = 0
         self._voxels_encoded_total = 0
@@ -138,8 +139,13 @@ class Edge:
             T_net_cam = self._T_net_map @ T_map_cam
             # every return (network frame): the voxels holding any are never called free, their nearest
             # nodes are measured; the net sees the seeded sample of them
-            returns = geo.depth_points(depth, pix, units, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
-                                       T_net_cam)
+            n = pix.shape[0]
+            if self._returns_buf.shape[0] < n:      # reused: no page faults for a fresh 6 MB every frame
+                self._returns_buf = np.empty((n, 3), np.float64)
+            returns = self._returns_buf[:n]
+            self._run_two(lambda i, w: geo.depth_points_into(depth, pix, units, intrinsics.fx, intrinsics.fy,
+                                                             intrinsics.cx, intrinsics.cy, T_net_cam, returns,
+                                                             n * i // w, n * (i + 1) // w))
             pts = returns[geo.sample_without_replacement(pix.shape[0], k, seed)].astype(np.float32)
             self._tick("sample", t0)
             return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns)
@@ -217,6 +223,14 @@ class Edge:
         self._last_stamp = stamp
         return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
+
+    def _run_two(self, work) -> None:
+        """work(i, 2) for i = 0 here and i = 1 on the helper thread (nogil kernels over row blocks)."""
+        other = self._helper.submit(work, 1, 2)
+        try:
+            work(0, 2)
+        finally:
+            other.result()
 
     def _evict(self, sensor_net: np.ndarray) -> int:
         """Memory bound (writer side): drop voxels whose centre is beyond map_radius_m of the sensor

@@ -130,10 +130,17 @@ def depth_points(depth, pixels, units_per_m, fx, fy, cx, cy, T):
     """Points [k,3] float64 of flat pixel indices [k] of a depth frame (pinhole: camera optical
     x right, y down, z forward = depth / units_per_m), moved by T (4x4, camera optical -> target
     frame; the identity gives camera points)."""
-    W = depth.shape[1]
     out = np.empty((pixels.shape[0], 3), np.float64)
+    depth_points_into(depth, pixels, units_per_m, fx, fy, cx, cy, T, out, 0, pixels.shape[0])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def depth_points_into(depth, pixels, units_per_m, fx, fy, cx, cy, T, out, i0, i1):
+    """`depth_points` of pixels[i0:i1] into out[i0:i1] (row blocks for several threads)."""
+    W = depth.shape[1]
     scale = np.float32(units_per_m)
-    for i in range(pixels.shape[0]):
+    for i in range(i0, i1):
         v = pixels[i] // W
         u = pixels[i] - v * W
         z = np.float64(np.float32(depth[v, u]) / scale)
@@ -141,7 +148,6 @@ def depth_points(depth, pixels, units_per_m, fx, fy, cx, cy, T):
         y = (v - cy) * z / fy
         for a in range(3):
             out[i, a] = T[a, 0] * x + T[a, 1] * y + T[a, 2] * z + T[a, 3]
-    return out
 
 
 @njit(cache=True, nogil=True)

@@ -292,14 +292,13 @@ def _tap_major(taps: np.ndarray) -> np.ndarray:
     return taps
 
 
-@njit(cache=True)
-def _maxpool(h2, map2, n_active, n_crops):
+@njit(cache=True, nogil=True)
+def _maxpool_crops(h2, map2, n_active, out, b0, b1):
     """MaxPool 2^3 of the conv2 output (active rows via map2, else the cell's class125 row after
-    the n_active rows) -> [B, C, 12, 12, 12]."""
+    the n_active rows) of crops b0..b1-1 -> out [B, C, 12, 12, 12]."""
     c = h2.shape[1]
-    out = np.empty((n_crops, c, POOLED, POOLED, POOLED), np.float32)
     rows = np.empty(8, np.int64)
-    for b in range(n_crops):
+    for b in range(b0, b1):
         for zo in range(POOLED):
             for yo in range(POOLED):
                 for xo in range(POOLED):
@@ -322,6 +321,19 @@ def _maxpool(h2, map2, n_active, n_crops):
                             if v > m:
                                 m = v
                         out[b, ch, zo, yo, xo] = m
+
+
+def _maxpool(h2, map2, n_active, n_crops, run_workers: RunWorkers | None = None) -> np.ndarray:
+    """[B, C, 12, 12, 12] maxpool (`_maxpool_crops`), the crops split over run_workers' workers."""
+    out = np.empty((n_crops, h2.shape[1], POOLED, POOLED, POOLED), np.float32)
+
+    def work(i, workers):
+        _maxpool_crops(h2, map2, n_active, out, n_crops * i // workers, n_crops * (i + 1) // workers)
+
+    if run_workers is None:
+        work(0, 1)
+    else:
+        run_workers(work)
     return out
 
 
@@ -337,7 +349,7 @@ def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm
                  run_workers: RunWorkers | None = None) -> np.ndarray:
     """keys [K] int64 (b * 24^3 + cell, distinct), x [K, 32] their grid values (every other cell 0)
     -> maxpool(stage24(grid)) [B, 32, 12, 12, 12]. gemm1/gemm2 run `encoder_conv24_{1,2}`;
-    run_workers (None: serial) splits the tap sums."""
+    run_workers (None: serial) splits the tap sums and the maxpool."""
     keys = np.ascontiguousarray(keys, np.int64)
     x = np.ascontiguousarray(x, np.float32)
     if x.ndim != 2 or x.shape[0] != keys.shape[0]:
@@ -347,7 +359,7 @@ def pooled_stage(keys: np.ndarray, x: np.ndarray, n_crops: int, gemm1: TableGemm
     r1 = book.cells1.shape[0]
     t2 = _norm_table(h1, book.cells1 // N_CELLS, r1, book.n_bg1, GROUPS, EPS)
     h2 = _tap_sum(_tap_major(gemm2(t2)), book.idx2, run_workers)
-    return _maxpool(h2, book.map2, book.cells2.shape[0], n_crops)
+    return _maxpool(h2, book.map2, book.cells2.shape[0], n_crops, run_workers)
 
 
 def active_cells(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
