@@ -51,8 +51,13 @@ def _pe_args(p: torch.Tensor) -> torch.Tensor:
     r = torch.fmod(p, nt.UNIT_SIZE_M)
     r = torch.where(r < 0, r + nt.UNIT_SIZE_M, r) / nt.UNIT_SIZE_M
     q = 2.0 * r - 1.0
-    freqs = torch.tensor(nt.FREQS, dtype=torch.float32).reshape(1, -1, 1)
-    return (q[:, None, :] * freqs).reshape(-1, 3 * nt.N_FREQ)
+    # column 3l + a = q_a 2^l pi as a product with a [3, 30] matrix of one nonzero per column: exact
+    # (q_a f + 0 + 0), and onnxruntime runs that MatMul ~8x faster than the broadcast [K,3,1] x [F] Mul
+    spread = torch.zeros(3, 3 * nt.N_FREQ, dtype=torch.float32)
+    for l, f in enumerate(nt.FREQS):
+        for a in range(3):
+            spread[a, 3 * l + a] = f
+    return q @ spread
 
 
 def pe_linear(fc: nn.Linear, p: torch.Tensor) -> torch.Tensor:
