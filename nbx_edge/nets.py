@@ -107,19 +107,25 @@ def verify_files(model_dir: Path, manifest: dict, names) -> None:
                              f"(file changed after export; re-export or restore it)")
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _source_index(p, n_full):
+    """grid_sample's source index of normalised p on an axis of n_full voxels: g = 2 p - 1, index
+    ((g + 1) / 2) * (n_full - 1), clipped to the border (float32, as torch)."""
+    i = ((np.float32(2.0) * p - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(n_full - 1)
+    return min(max(i, np.float32(0.0)), np.float32(n_full - 1))
+
+
 @njit(cache=True, nogil=True)
-def _sample_into(volume_cl, b, px, py, pz, feat, k):
-    """feat[k, :C] = volume_cl[b] ([D,H,W,C] channel-last) sampled at normalised (px, py, pz) (indexing
-    W, H, D) like grid_sample(align_corners=True, padding_mode='border'); a column C (if feat has one)
-    is set to 1 (the MLP graph's bias column)."""
+def _sample_into(volume_cl, b, px, py, pz, feat, k, n_full, off):
+    """feat[k, :C] = the feature volume of crop b sampled at normalised (px, py, pz) (indexing W, H, D)
+    like grid_sample(align_corners=True, padding_mode='border') on its n_full^3 voxels; volume_cl[b]
+    ([D,H,W,C] channel-last) holds voxels off.. of each axis (all of them: off 0, size n_full; a box
+    `_grid_box` gave: the same floats, its indices shifted exactly). A column C (if feat has one) is set
+    to 1 (the MLP graph's bias column)."""
     _, dd, hh, ww, nc = volume_cl.shape
-    # grid_sample: g = 2 pn - 1; source index ((g + 1) / 2) * (size - 1), clipped to the border
-    ix = ((np.float32(2.0) * px - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(ww - 1)
-    iy = ((np.float32(2.0) * py - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(hh - 1)
-    iz = ((np.float32(2.0) * pz - np.float32(1.0) + np.float32(1.0)) / np.float32(2.0)) * np.float32(dd - 1)
-    ix = min(max(ix, np.float32(0.0)), np.float32(ww - 1))
-    iy = min(max(iy, np.float32(0.0)), np.float32(hh - 1))
-    iz = min(max(iz, np.float32(0.0)), np.float32(dd - 1))
+    ix = _source_index(px, n_full) - np.float32(off)
+    iy = _source_index(py, n_full) - np.float32(off)
+    iz = _source_index(pz, n_full) - np.float32(off)
     x0 = int(np.floor(ix))
     y0 = int(np.floor(iy))
     z0 = int(np.floor(iz))
@@ -142,19 +148,33 @@ def _sample_into(volume_cl, b, px, py, pz, feat, k):
 
 
 @njit(cache=True, nogil=True)
+def _grid_box(axes, lo, ext, n_full):
+    """(first, last) voxel index any grid query of axes [B,n,3] reads on any axis (floor of its source
+    index and the next, capped at n_full - 1), with the floats of `_grid_chunk`."""
+    first, last = n_full, 0
+    for b in range(axes.shape[0]):
+        for a in range(3):
+            for j in range(axes.shape[1]):
+                i = int(np.floor(_source_index((axes[b, j, a] - lo[b, a]) / ext[b, a], n_full)))
+                first = min(first, i)
+                last = max(last, min(i + 1, n_full - 1))
+    return first, last
+
+
+@njit(cache=True, nogil=True)
 def _sample_points(volume_cl, pn, out):
     """Channel-last volumes [B,D,H,W,C] at normalised coords pn [B,M,3] -> out [B,M,C]."""
     for b in range(pn.shape[0]):
         for i in range(pn.shape[1]):
-            _sample_into(volume_cl, b, pn[b, i, 0], pn[b, i, 1], pn[b, i, 2], out[b], i)
+            _sample_into(volume_cl, b, pn[b, i, 0], pn[b, i, 1], pn[b, i, 2], out[b], i, volume_cl.shape[3], 0)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _grid_chunk(volume_cl, axes, terms, lo, ext, start, stop, feat, pos):
+def _grid_chunk(volume_cl, n_full, off, axes, terms, lo, ext, start, stop, feat, pos):
     """Grid queries start..stop-1 (of the [B, n^3] grids, [kx, ky, kz] order) -> features feat[:stop-start]
     and position terms pos[:stop-start] = (T_x + T_y) + T_z from the axis terms [B n, 3, 32] of axes
-    [B,n,3]; lo, ext [B,3] the crops' corners and sizes."""
+    [B,n,3]; lo, ext [B,3] the crops' corners and sizes; volume_cl, n_full, off as `_sample_into`."""
     n = axes.shape[1]
     n3 = n * n * n
     for q in range(start, stop):
@@ -165,13 +185,13 @@ def _grid_chunk(volume_cl, axes, terms, lo, ext, start, stop, feat, pos):
         kz = r % n
         k = q - start
         _sample_into(volume_cl, b, (axes[b, kx, 0] - lo[b, 0]) / ext[b, 0], (axes[b, ky, 1] - lo[b, 1]) / ext[b, 1],
-                     (axes[b, kz, 2] - lo[b, 2]) / ext[b, 2], feat, k)
+                     (axes[b, kz, 2] - lo[b, 2]) / ext[b, 2], feat, k, n_full, off)
         for c in range(pos.shape[1]):
             pos[k, c] = (terms[b * n + kx, 0, c] + terms[b * n + ky, 1, c]) + terms[b * n + kz, 2, c]
 
 
 @njit(cache=True, nogil=True)
-def _points_chunk(volume_cl, queries, terms, lo, ext, start, stop, feat, pos):
+def _points_chunk(volume_cl, n_full, off, queries, terms, lo, ext, start, stop, feat, pos):
     """Point queries start..stop-1 of queries [B,M,3] (flattened) with their axis terms [B M, 3, 32] ->
     feat[:stop-start], pos[:stop-start] (the same additions as `_grid_chunk`)."""
     m = queries.shape[1]
@@ -180,7 +200,7 @@ def _points_chunk(volume_cl, queries, terms, lo, ext, start, stop, feat, pos):
         i = q - b * m
         k = q - start
         _sample_into(volume_cl, b, (queries[b, i, 0] - lo[b, 0]) / ext[b, 0], (queries[b, i, 1] - lo[b, 1]) / ext[b, 1],
-                     (queries[b, i, 2] - lo[b, 2]) / ext[b, 2], feat, k)
+                     (queries[b, i, 2] - lo[b, 2]) / ext[b, 2], feat, k, n_full, off)
         for c in range(pos.shape[1]):
             pos[k, c] = (terms[q, 0, c] + terms[q, 1, c]) + terms[q, 2, c]
 
@@ -234,7 +254,8 @@ class Nets:
     def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str, mlp_sessions=(),
                  pointnet_sessions=(), decoder_chain=None):
         self._s = sessions
-        # (part sessions, CodeNorms between them) of the cut INT8 decoder, or None: the whole graph
+        # (part sessions, CodeNorms between them, the unpadded last part or None) of the cut INT8 decoder,
+        # or None: the whole graph
         self._decoder_chain = decoder_chain
         # decoder_mlp and the PointNet blocks as several 1-thread sessions, one per worker over interleaved
         # chunks: their small row-wise GEMMs scale better across cores that way than with intra-op
@@ -300,7 +321,8 @@ class Nets:
             raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder must be "
                              f"{{parts: [K+1 files], norms: [K specs]}}, got {split!r:.200}")
         if verify:
-            verify_files(model_dir, manifest, [files[g] for g in GRAPHS] + (split["parts"] if split else []))
+            verify_files(model_dir, manifest, [files[g] for g in GRAPHS]
+                         + ([f for f in split["parts"] + [split.get("last_valid")] if f] if split else []))
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
@@ -328,8 +350,8 @@ class Nets:
             except (KeyError, TypeError, ValueError) as e:
                 raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: bad norm ({e})") from e
             parts = [ort.InferenceSession(str(model_dir / f), so, providers=["CPUExecutionProvider"])
-                     for f in split["parts"]]
-            chain = (parts, norms)
+                     for f in split["parts"] + [split.get("last_valid")] if f]
+            chain = (parts[:len(norms) + 1], norms, parts[len(norms) + 1] if "last_valid" in split else None)
         nets = cls(sessions, manifest, model_dir, precision, [w["decoder_mlp"] for w in workers],
                    [[w[g] for g in POINTNET_GRAPHS] for w in workers], chain)
         nets._warm_up()
@@ -485,19 +507,27 @@ class Nets:
         """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24] (a view of the graph's
         channel-last [B,24,24,24,32]; decoding reads that output directly)."""
         z = _f32("latents", latents, self.latent_shape, 5)
-        return self._volume_cl(z).transpose(0, 4, 1, 2, 3)
+        return self._volume_cl(z)[0].transpose(0, 4, 1, 2, 3)
 
-    def _volume_cl(self, z: np.ndarray) -> np.ndarray:
-        """Validated latents [B,128,6,6,6] -> channel-last feature volumes [B,24,24,24,32]: the decoder
-        graph, or its parts with the code norms between them (split across the row workers' threads)."""
+    def _volume_cl(self, z: np.ndarray, box=None) -> tuple[np.ndarray, int]:
+        """Validated latents [B,128,6,6,6] -> (channel-last feature volumes, off): the decoder graph, or its
+        parts with the code norms between them (split across the row workers' threads), [B,24,24,24,32]
+        and off 0; given box (first, last) voxel indices that the queries read (`_grid_box`), a cut
+        decoder with an unpadded last part computes only that cube: [B,S,S,S,32], S = last - first + 1,
+        off = first (the same floats there)."""
         if self._decoder_chain is None:
-            return self._s["decoder"].run(None, {"latents": z})[0]
-        parts, norms = self._decoder_chain
+            return self._s["decoder"].run(None, {"latents": z})[0], 0
+        parts, norms, last_valid = self._decoder_chain
         x = parts[0].run(None, {"latents": z})[0]
         workers = len(self._pn_s)
-        for norm, part in zip(norms, parts[1:]):
-            x = part.run(None, {CODES_INPUT: norm(x, lambda work: self._run_workers(workers, work))})[0]
-        return x
+        for j, (norm, part) in enumerate(zip(norms, parts[1:])):
+            codes = norm(x, lambda work: self._run_workers(workers, work))
+            if j == len(norms) - 1 and last_valid is not None and box is not None \
+                    and box[0] >= 1 and box[1] <= self.grid - 2:
+                a, e = box[0] - 1, box[1] + 2                         # the cube grown by the 3^3 conv's radius
+                return last_valid.run(None, {CODES_INPUT: np.ascontiguousarray(codes[:, a:e, a:e, a:e])})[0], box[0]
+            x = part.run(None, {CODES_INPUT: codes})[0]
+        return x, 0
 
     def _axis_terms(self, coords: np.ndarray) -> np.ndarray:
         """coords [K,3] world -> [K,3,32] first-layer position terms T_a(coords[:, a]) per axis a."""
@@ -517,13 +547,13 @@ class Nets:
                              f"crop_hi {hi.shape[0]}, queries {b}")
         return _f32("latents", latents, self.latent_shape, 5), lo, hi
 
-    def _decode(self, z, lo, hi, n_queries: int, chunk_fn) -> np.ndarray:
-        """Logits [B * n_queries] of each crop's queries (inputs from `_crops`): the decoder volume, then
-        per chunk of _MLP_CHUNK queries chunk_fn(volume_cl, lo, ext, start, stop, feat, pos) (a nogil
-        numba kernel writing the chunk's sampled features and position terms) and decoder_mlp on them.
-        Each 1-thread MLP session has a worker over interleaved chunks, so that one chunk's sampling
-        overlaps another's MLP."""
-        volume_cl = self._volume_cl(z)                                       # [B,24,24,24,32]
+    def _decode(self, z, lo, hi, n_queries: int, chunk_fn, box=None) -> np.ndarray:
+        """Logits [B * n_queries] of each crop's queries (inputs from `_crops`): the decoder volume (of
+        `box` if given, see `_volume_cl`), then per chunk of _MLP_CHUNK queries
+        chunk_fn(volume_cl, n_full, off, lo, ext, start, stop, feat, pos) (a nogil numba kernel writing
+        the chunk's sampled features and position terms) and decoder_mlp on them. Each 1-thread MLP
+        session has a worker over interleaved chunks, so that one chunk's sampling overlaps another's MLP."""
+        volume_cl, off = self._volume_cl(z, box)
         ext = hi - lo
         total = lo.shape[0] * n_queries
         out = np.empty(total, np.float32)
@@ -534,7 +564,7 @@ class Nets:
             feat = np.empty((_MLP_CHUNK, self._mlp_feature_cols), np.float32)
             pos = np.empty((_MLP_CHUNK, self.feature_channels), np.float32)
             for s, e in chunks[i::workers]:
-                chunk_fn(volume_cl, lo, ext, s, e, feat, pos)
+                chunk_fn(volume_cl, self.grid, off, lo, ext, s, e, feat, pos)
                 out[s:e] = session.run(None, {"position": pos[:e - s], "features": feat[:e - s]})[0]
 
         self._run_workers(min(len(self._mlp_s), len(chunks)), work)
@@ -548,8 +578,8 @@ class Nets:
         crops = self._crops(latents, crop_lo, crop_hi, b)
         terms = self._axis_terms(q.reshape(-1, 3))
 
-        def chunk(volume_cl, lo, ext, s, e, feat, pos):
-            _points_chunk(volume_cl, q, terms, lo, ext, s, e, feat, pos)
+        def chunk(volume_cl, n_full, off, lo, ext, s, e, feat, pos):
+            _points_chunk(volume_cl, n_full, off, q, terms, lo, ext, s, e, feat, pos)
 
         return self._decode(*crops, m, chunk).reshape(b, m)
 
@@ -563,7 +593,8 @@ class Nets:
         axes = grid_axes(qlo, size, n)
         terms = self._axis_terms(np.ascontiguousarray(axes.reshape(b * n, 3)))     # [B n, 3, 32]
 
-        def chunk(volume_cl, lo, ext, s, e, feat, pos):
-            _grid_chunk(volume_cl, axes, terms, lo, ext, s, e, feat, pos)
+        def chunk(volume_cl, n_full, off, lo, ext, s, e, feat, pos):
+            _grid_chunk(volume_cl, n_full, off, axes, terms, lo, ext, s, e, feat, pos)
 
-        return self._decode(*crops, n ** 3, chunk).reshape(b, n, n, n)
+        z, lo, hi = crops
+        return self._decode(z, lo, hi, n ** 3, chunk, box=_grid_box(axes, lo, hi - lo, self.grid)).reshape(b, n, n, n)

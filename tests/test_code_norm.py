@@ -80,7 +80,8 @@ def test_split_decoder_equals_whole_graph(random_models_dir):
     m = json.loads((random_models_dir / "manifest.json").read_text())
     split = m["split_graphs"]["int8"]["decoder"]
     assert len(split["parts"]) == 4 and len(split["norms"]) == 3
-    for f in split["parts"]:
+    assert split["last_valid"] == "decoder.int8.part3.valid.onnx"
+    for f in split["parts"] + [split["last_valid"]]:
         assert m["files"][f]["sha256"] == rt.sha256_of(random_models_dir / f)
     whole = rt.Nets.load(random_models_dir, "int8", split_norms=False)
     cut = rt.Nets.load(random_models_dir, "int8")
@@ -136,3 +137,29 @@ def test_split_decoder_keeps_the_redwood_map(redwood_dir):
     print(f"states: free {(sa == 1).mean():.3f}, occupied {(sa == 2).mean():.3f}, differing {np.mean(sa != sb):.2e}; "
           f"logits differing {np.mean(la != lb):.2e}")
     assert np.mean(sa != sb) < 1e-3
+
+
+def test_cropped_decoder_volume_gives_the_same_logits(random_models_dir):
+    """decode_grid on the CPU configuration's query grid (d_q = d_V) reads voxels 1..21 of the 24^3
+    volume: the unpadded last part computes only those (same floats); a grid reaching the border
+    (boundary interpolation's larger query volume) takes the full volume."""
+    nets = rt.Nets.load(random_models_dir, "int8")
+    parts, norms, valid = nets._decoder_chain
+    assert valid is not None
+    rng = np.random.default_rng(5)
+    z = (0.5 * rng.standard_normal((3, 128, 6, 6, 6))).astype(np.float32)
+    lo = rng.uniform(-4, 4, (3, 3)).astype(np.float32)
+    hi = lo + np.float32(1.2)
+    assert rt._grid_box(rt.grid_axes(lo + np.float32(0.1), 1.0, 25), lo, hi - lo, 24) == (1, 21)
+    assert rt._grid_box(rt.grid_axes(lo + np.float32(0.05), 1.1, 28), lo, hi - lo, 24)[0] == 0
+    got = {}
+    for name, chain in (("cropped", (parts, norms, valid)), ("full", (parts, norms, None))):
+        nets._decoder_chain = chain
+        got[name] = (nets.decode_grid(z, lo, hi, lo + np.float32(0.1)),
+                     nets.decode_grid(z, lo, hi, lo + np.float32(0.05), size=1.1, n=28))
+    assert np.array_equal(got["cropped"][0], got["full"][0])
+    assert np.array_equal(got["cropped"][1], got["full"][1])
+    nets._decoder_chain = (parts, norms, valid)
+    volume, off = nets._volume_cl(z, (1, 21))
+    assert volume.shape == (3, 21, 21, 21, 32) and off == 1
+    assert nets._volume_cl(z, (0, 22))[0].shape == (3, 24, 24, 24, 32)

@@ -66,7 +66,8 @@ def _first_downstream(tensor: str, readers: dict, op_type: str):
 
 def split_at_code_norms(src: Path, out_dir: Path, stem: str) -> dict | None:
     """Write `<stem>.part<k>.onnx` (k = 0..K) cut at src's K code-fed norms into out_dir; returns
-    {"parts": [file names], "norms": [CodeNorm specs]}, or None when src has none."""
+    {"parts": [file names], "norms": [CodeNorm specs], "last_valid": file of `_valid_last_part`},
+    or None when src has none."""
     import onnx
     from onnx import TensorProto, helper, utils
 
@@ -94,5 +95,29 @@ def split_at_code_norms(src: Path, out_dir: Path, stem: str) -> dict | None:
             onnx.checker.check_model(part)
             onnx.save(part, str(path))
         parts.append(name)
-    return {"parts": parts, "norms": [n["spec"] for n in norms]}
+    spec = {"parts": parts, "norms": [n["spec"] for n in norms]}
+    valid = _valid_last_part(Path(out_dir) / parts[-1], Path(out_dir) / f"{stem}.part{len(norms)}.valid.onnx")
+    if valid is not None:
+        spec["last_valid"] = valid
+    return spec
+
+
+def _valid_last_part(src: Path, dst: Path) -> str | None:
+    """The last part with its 3^3 convolution unpadded (pads 0), written to dst: fed the codes of a
+    sub-box grown by 1 on every side, it gives the full part's output on that sub-box exactly (the
+    runtime crops the decoder volume to the box its grid queries read). Returns dst's name, or None
+    when the part has no such convolution as its first."""
+    import onnx
+
+    part = onnx.load(str(src))
+    convs = [n for n in part.graph.node if n.op_type == "Conv"]
+    if not convs:
+        return None
+    attrs = {a.name: a for a in convs[0].attribute}
+    if list(attrs["kernel_shape"].ints) != [3, 3, 3] or list(attrs["pads"].ints) != [1] * 6:
+        return None
+    attrs["pads"].ints[:] = [0] * 6
+    onnx.checker.check_model(part)
+    onnx.save(part, str(dst))
+    return dst.name
 

@@ -4,8 +4,9 @@
 
 Writes encoder_block0..4/encoder_conv24_1,2/encoder/fusion/decoder/decoder_pos/decoder_mlp `.onnx` (fp32)
 and `.int8.onnx` (QDQ, calibrated on real crops built from depth frames), the INT8 decoder also cut at
-its code-fed GroupNorms (`decoder.int8.part0..3.onnx`, tools/export/norm_split.py: the runtime runs
-those norms in numba), and `manifest.json` (see nbx_edge/nets.py for the graphs).
+its code-fed GroupNorms (`decoder.int8.part0..3.onnx` and the unpadded `part3.valid`,
+tools/export/norm_split.py: the runtime runs those norms in numba), and `manifest.json` (see
+nbx_edge/nets.py for the graphs).
 """
 
 from __future__ import annotations
@@ -263,7 +264,7 @@ def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict, spli
     """manifest.json: config, graph files per precision, the INT8 graphs cut at code-fed norms
     (`split_graphs`: {"int8": {graph: {"parts", "norms"}}}), sha256 of every file, `extra`."""
     names = [n for p in precisions for n in _files(p).values()]
-    names += [n for spec in (splits or {}).values() for n in spec["parts"]]
+    names += [n for spec in (splits or {}).values() for n in spec["parts"] + [spec.get("last_valid")] if n]
     files = {n: {"sha256": rt.sha256_of(out_dir / n), "bytes": (out_dir / n).stat().st_size} for n in dict.fromkeys(names)}
     manifest = {"format_version": rt.FORMAT_VERSION, "opset": OPSET,
                 "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
