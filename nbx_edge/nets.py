@@ -13,9 +13,10 @@ coordinates -> the decoder's first-layer position term, one [32] vector per axis
 manifest's `graphs` maps each graph to its file per precision), and `manifest.json` with their
 sha256 and the configuration the nets assume. The INT8 decoder also comes cut at its code-fed
 GroupNorms (`split_graphs`: parts run by onnxruntime, the norms between them by nbx_edge.code_norm);
-the whole graph is kept as their reference (Nets.load(split_norms=False)). numba does the encoder's binning, per-cell pooling
-and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping crops), the rest of the
-sparse 24^3 stage (rulebook, GroupNorm statistics, tap sums, maxpool) and, per chunk of queries,
+the whole graph is kept as their reference (Nets.load(split_norms=False)). numba does the encoder's
+binning, per-cell pooling and scatter-mean (nbx_edge.cell_pooling, cells shared between overlapping
+crops), the rest of the sparse 24^3 stage (rulebook, GroupNorm statistics, tap sums, maxpool; tap
+sums and maxpool split over the row workers), the INT8 decoder's code norms and, per chunk of queries,
 the decoder's trilinear feature sampling (align_corners, border, continuous index pn * 23)
 together with the position terms, in nogil kernels that the MLP workers run beside the MLP;
 onnxruntime runs the nets.
@@ -348,7 +349,8 @@ class Nets:
             try:
                 norms = [CodeNorm.from_spec(n) for n in split["norms"]]
             except (KeyError, TypeError, ValueError) as e:
-                raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: bad norm ({e})") from e
+                raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: "
+                                 f"bad norm ({e})") from e
             parts = [ort.InferenceSession(str(model_dir / f), so, providers=["CPUExecutionProvider"])
                      for f in split["parts"] + [split.get("last_valid")] if f]
             chain = (parts[:len(norms) + 1], norms, parts[len(norms) + 1] if "last_valid" in split else None)

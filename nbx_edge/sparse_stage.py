@@ -21,8 +21,9 @@ Where the work runs: the GEMM in onnxruntime (`encoder_conv24_{1,2}`: table [T, 
 numba the rest: rulebook, statistics, the tap sum out(o) = relu(sum_k taps[k, row(o+k)]) and the
 maxpool. Tap-major taps: consecutive output cells read consecutive rows of each tap's plane (27
 sequential streams; rows of [T, 27*32] are 3.5 KB apart, one page each); folders exported before
-(taps [T, 27*32]) are read through a [27, T, 32] view, the same floats. (Multiplying the T table rows instead of an im2col of the R > T output rows: 1.9-3.6x
-fewer MACs and no [R, 864] gather; about 5x faster here.)
+(taps [T, 27*32]) are read through a [27, T, 32] view, the same floats. (Multiplying the T table
+rows instead of an im2col of the R > T output rows: 1.9-3.6x fewer MACs and no [R, 864] gather;
+about 5x faster here.)
 
 Rows of a conv's output: the crops' active cells (crop-major, cells ascending), then per crop its
 virtual background rows (27 for conv1, 125 for conv2). Tables: conv1 [K occupied | B background

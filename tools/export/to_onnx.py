@@ -265,7 +265,8 @@ def _write_manifest(out_dir: Path, precisions, tau_occ: float, extra: dict, spli
     (`split_graphs`: {"int8": {graph: {"parts", "norms"}}}), sha256 of every file, `extra`."""
     names = [n for p in precisions for n in _files(p).values()]
     names += [n for spec in (splits or {}).values() for n in spec["parts"] + [spec.get("last_valid")] if n]
-    files = {n: {"sha256": rt.sha256_of(out_dir / n), "bytes": (out_dir / n).stat().st_size} for n in dict.fromkeys(names)}
+    files = {n: {"sha256": rt.sha256_of(out_dir / n), "bytes": (out_dir / n).stat().st_size}
+             for n in dict.fromkeys(names)}
     manifest = {"format_version": rt.FORMAT_VERSION, "opset": OPSET,
                 "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "config": dict(CONFIG, tau_occ=tau_occ),
