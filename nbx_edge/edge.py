@@ -212,8 +212,7 @@ class Edge:
                 self._tick("encode", t0)
         finally:
             hit_nodes, measure_s = measure.result() if measure is not None else (None, 0.0)
-        self._time_s["measure"] += measure_s
-        self._time_n["measure"] += 1
+        self._add_time("measure", measure_s)
         decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame, hit_slots=hit_slots,
                                      observed_slots=carve_slots, encoded_slots=enc_slots, hit_nodes=hit_nodes)
         self._evict(sensor_net)
@@ -533,7 +532,10 @@ class Edge:
         }
 
     def _tick(self, stage: str, t0: float) -> None:
-        self._time_s[stage] += time.perf_counter() - t0
+        self._add_time(stage, time.perf_counter() - t0)
+
+    def _add_time(self, stage: str, seconds: float) -> None:
+        self._time_s[stage] += seconds
         self._time_n[stage] += 1
 
 

@@ -321,9 +321,9 @@ class Nets:
                                   or len(split["parts"]) != len(split["norms"]) + 1):
             raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder must be "
                              f"{{parts: [K+1 files], norms: [K specs]}}, got {split!r:.200}")
+        split_files = [f for f in split["parts"] + [split.get("last_valid")] if f] if split else []
         if verify:
-            verify_files(model_dir, manifest, [files[g] for g in GRAPHS]
-                         + ([f for f in split["parts"] + [split.get("last_valid")] if f] if split else []))
+            verify_files(model_dir, manifest, [files[g] for g in GRAPHS] + split_files)
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
@@ -352,7 +352,7 @@ class Nets:
                 raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: "
                                  f"bad norm ({e})") from e
             parts = [ort.InferenceSession(str(model_dir / f), so, providers=["CPUExecutionProvider"])
-                     for f in split["parts"] + [split.get("last_valid")] if f]
+                     for f in split_files]
             chain = (parts[:len(norms) + 1], norms, parts[len(norms) + 1] if "last_valid" in split else None)
         nets = cls(sessions, manifest, model_dir, precision, [w["decoder_mlp"] for w in workers],
                    [[w[g] for g in POINTNET_GRAPHS] for w in workers], chain)
@@ -406,8 +406,7 @@ class Nets:
         return self._pooled(*ss.active_cells(g), g.shape[0])
 
     def _pooled(self, keys, x, n_crops: int) -> np.ndarray:
-        return ss.pooled_stage(keys, x, n_crops, *self._conv24,
-                               run_workers=lambda work: self._run_workers(len(self._pn_s), work))
+        return ss.pooled_stage(keys, x, n_crops, *self._conv24, run_workers=self._split)
 
     @staticmethod
     def _encoder_inputs(points, crop_index, crop_lo, crop_hi):
@@ -447,6 +446,11 @@ class Nets:
         elif workers > 1:
             for f in [self._pool.submit(work, i, workers) for i in range(workers)]:
                 f.result()
+
+    def _split(self, work) -> None:
+        """work(i, workers) over one worker per PointNet session set (the numba splits of the sparse
+        stage and the decoder's code norms)."""
+        self._run_workers(len(self._pn_s), work)
 
     def _pointnet(self, plan: cp.PoolingPlan, chunk_rows: int = _PN_CHUNK) -> np.ndarray:
         """PointNet features [R,32] of a plan's rows. Each worker runs its own 1-thread block sessions:
@@ -521,9 +525,8 @@ class Nets:
             return self._s["decoder"].run(None, {"latents": z})[0], 0
         parts, norms, last_valid = self._decoder_chain
         x = parts[0].run(None, {"latents": z})[0]
-        workers = len(self._pn_s)
         for j, (norm, part) in enumerate(zip(norms, parts[1:])):
-            codes = norm(x, lambda work: self._run_workers(workers, work))
+            codes = norm(x, self._split)
             if j == len(norms) - 1 and last_valid is not None and box is not None \
                     and box[0] >= 1 and box[1] <= self.grid - 2:
                 a, e = box[0] - 1, box[1] + 2                         # the cube grown by the 3^3 conv's radius

@@ -279,11 +279,16 @@ def _tap_sum(taps, idx, run_workers: RunWorkers | None = None) -> np.ndarray:
     def work(i, workers):
         _tap_sum_rows(taps, idx, out, n * i // workers, n * (i + 1) // workers)
 
+    _run(work, run_workers)
+    return out
+
+
+def _run(work, run_workers: RunWorkers | None) -> None:
+    """work(i, workers) over run_workers' workers, or work(0, 1) here when None."""
     if run_workers is None:
         work(0, 1)
     else:
         run_workers(work)
-    return out
 
 
 def _tap_major(taps: np.ndarray) -> np.ndarray:
@@ -331,10 +336,7 @@ def _maxpool(h2, map2, n_active, n_crops, run_workers: RunWorkers | None = None)
     def work(i, workers):
         _maxpool_crops(h2, map2, n_active, out, n_crops * i // workers, n_crops * (i + 1) // workers)
 
-    if run_workers is None:
-        work(0, 1)
-    else:
-        run_workers(work)
+    _run(work, run_workers)
     return out
 
 
