@@ -99,6 +99,43 @@ def test_autopilot_reboot_resyncs_clock(tmp_path):
         _check_pose_matches(link, traj, t0)
 
 
+def test_sim_autopilot_sends_late_pre_reboot_messages_on_the_first_boot_clock(tmp_path):
+    """A message due before --reboot-at but sent after the fault was applied (the process was
+    descheduled and catches up) is stamped on the first boot clock; it used to be stamped on the new
+    one, a negative time that made pymavlink raise and killed the simulated autopilot (a flaky
+    test_autopilot_reboot_resyncs_clock)."""
+    import argparse
+
+    from nbx_edge.mavlink.connection import mavutil
+    from nbx_edge.mavlink.sim_autopilot import SimAutopilot
+    from mavlink_helpers import write_trajectory
+
+    write_trajectory(tmp_path / "traj.npz")
+    rx = mavutil().mavlink_connection("udpin:127.0.0.1:0", dialect="common")
+    port = rx.port.getsockname()[1]
+    t0, reboot_at, boot_offset = time.monotonic(), 2.5, 7.25
+    args = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", trajectory=str(tmp_path / "traj.npz"),
+                              style="ardupilot", system_id=1, t0=t0, t0_file=None, boot_offset_s=boot_offset,
+                              stream_rate_hz=0.0, duration=1.0, record=None, drop_streams_at=None,
+                              reset_at=None, reboot_at=reboot_at)
+    sim = SimAutopilot(args)
+    try:
+        sim.faults(t0 + reboot_at + 0.2)                   # the reboot is applied ...
+        sim.send_stream(32, t0 + reboot_at - 0.1)          # ... then a message due before it goes out
+        sim.send_stream(32, t0 + reboot_at + 0.1)
+        stamps = []
+        end = time.monotonic() + 5.0
+        while len(stamps) < 2 and time.monotonic() < end:
+            msg = rx.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.5)
+            if msg is not None:
+                stamps.append(msg.time_boot_ms)
+    finally:
+        sim.link.close()
+        rx.close()
+    assert len(stamps) == 2                                 # int() truncates: within 1 ms
+    assert abs(stamps[0] - (boot_offset + reboot_at - 0.1) * 1e3) <= 1 and abs(stamps[1] - 100) <= 1
+
+
 def test_obstacle_distance_reaches_the_autopilot(tmp_path):
     from nbx_edge.frames import quat_to_rotation
     from nbx_edge.mavlink.obstacle import UINT16_MAX, ObstacleConfig, ObstaclePublisher

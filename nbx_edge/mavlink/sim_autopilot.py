@@ -66,6 +66,7 @@ class SimAutopilot:
         # The autopilot booted boot_offset_s before the flight (or before it started, while it
         # waits for --t0-file).
         self.boot = (self.t0 if math.isfinite(self.t0) else start) - args.boot_offset_s
+        self.first_boot = self.boot     # the boot before a --reboot-at fault (self.boot moves there)
         self.intervals: dict[int, float] = {mid: 0.0 for mid in STREAMABLE}
         if args.stream_rate_hz > 0:
             for mid in self._native():
@@ -106,7 +107,9 @@ class SimAutopilot:
         reset = self._after(self.args.reset_at, t_flight)
         self.reset_counter = int(reset)
         p = p + (np.array([5.0, 0.0, 0.0]) if reset else 0.0)
-        tb = when - (self.t0 + self.args.reboot_at) if self._after(self.args.reboot_at, t_flight) else self.boot_s(when)
+        # by the message's own instant: a message due before the reboot but sent late, after faults()
+        # moved self.boot, keeps the first boot's clock (not a negative time on the new one)
+        tb = when - (self.t0 + self.args.reboot_at) if self._after(self.args.reboot_at, t_flight) else when - self.first_boot
         if mid == 331:
             nan9 = [float("nan")] + [0.0] * 20
             mav.send(ml.MAVLink_odometry_message(
