@@ -32,7 +32,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +55,10 @@ _MLP_CHUNK = 2048        # query points per decoder_mlp call: keeps its 32-wide 
 # cache-resident through the 5 blocks. 30 Redwood frames (12.6k rows each), 1 worker, shared 2-core
 # machine (tools/bench_pointnet.py): 16-20 ms/frame at 512-1024 rows, 25-35 in one call per block
 _PN_CHUNK = 1024
-_PN_ALIGN = 64           # block 0's chunks start at multiples of this many points (see Nets._pointnet)
+# crop groups per lane in a crop-parallel encode, taken from one queue largest first: balances the lanes
+# when the helper thread's work (measured nodes) takes one of the two cores for part of the encode
+ENCODE_GROUPS_PER_LANE = 2
+_PN_ALIGN = 64           # block 0 runs on whole multiples of this many points (see Nets._pointnet)
 
 
 class ModelError(RuntimeError):
@@ -172,10 +177,11 @@ def _sample_points(volume_cl, pn, out):
 
 
 @njit(cache=True, nogil=True)
-def _grid_chunk(volume_cl, n_full, off, axes, terms, lo, ext, start, stop, feat, pos):
+def _grid_chunk(volume_cl, b0, n_full, off, axes, terms, lo, ext, start, stop, feat, pos):
     """Grid queries start..stop-1 (of the [B, n^3] grids, [kx, ky, kz] order) -> features feat[:stop-start]
     and position terms pos[:stop-start] = (T_x + T_y) + T_z from the axis terms [B n, 3, 32] of axes
-    [B,n,3]; lo, ext [B,3] the crops' corners and sizes; volume_cl, n_full, off as `_sample_into`."""
+    [B,n,3]; lo, ext [B,3] the crops' corners and sizes; volume_cl holds crops b0.. (volume_cl[b - b0] is
+    crop b's), n_full and off as `_sample_into`."""
     n = axes.shape[1]
     n3 = n * n * n
     for q in range(start, stop):
@@ -185,22 +191,22 @@ def _grid_chunk(volume_cl, n_full, off, axes, terms, lo, ext, start, stop, feat,
         ky = (r // n) % n
         kz = r % n
         k = q - start
-        _sample_into(volume_cl, b, (axes[b, kx, 0] - lo[b, 0]) / ext[b, 0], (axes[b, ky, 1] - lo[b, 1]) / ext[b, 1],
+        _sample_into(volume_cl, b - b0, (axes[b, kx, 0] - lo[b, 0]) / ext[b, 0], (axes[b, ky, 1] - lo[b, 1]) / ext[b, 1],
                      (axes[b, kz, 2] - lo[b, 2]) / ext[b, 2], feat, k, n_full, off)
         for c in range(pos.shape[1]):
             pos[k, c] = (terms[b * n + kx, 0, c] + terms[b * n + ky, 1, c]) + terms[b * n + kz, 2, c]
 
 
 @njit(cache=True, nogil=True)
-def _points_chunk(volume_cl, n_full, off, queries, terms, lo, ext, start, stop, feat, pos):
+def _points_chunk(volume_cl, b0, n_full, off, queries, terms, lo, ext, start, stop, feat, pos):
     """Point queries start..stop-1 of queries [B,M,3] (flattened) with their axis terms [B M, 3, 32] ->
-    feat[:stop-start], pos[:stop-start] (the same additions as `_grid_chunk`)."""
+    feat[:stop-start], pos[:stop-start] (the same additions as `_grid_chunk`; volume_cl from crop b0)."""
     m = queries.shape[1]
     for q in range(start, stop):
         b = q // m
         i = q - b * m
         k = q - start
-        _sample_into(volume_cl, b, (queries[b, i, 0] - lo[b, 0]) / ext[b, 0], (queries[b, i, 1] - lo[b, 1]) / ext[b, 1],
+        _sample_into(volume_cl, b - b0, (queries[b, i, 0] - lo[b, 0]) / ext[b, 0], (queries[b, i, 1] - lo[b, 1]) / ext[b, 1],
                      (queries[b, i, 2] - lo[b, 2]) / ext[b, 2], feat, k, n_full, off)
         for c in range(pos.shape[1]):
             pos[k, c] = (terms[q, 0, c] + terms[q, 1, c]) + terms[q, 2, c]
@@ -249,12 +255,68 @@ def _f32(name: str, a, shape_tail: tuple, ndim: int | None = None) -> np.ndarray
     return a
 
 
+_SHARED_ARENA_LOCK = threading.Lock()
+_shared_arena_registered = False
+
+
+def _register_shared_arena(ort) -> None:
+    """Register onnxruntime's process-wide CPU arena once (sessions opt in with session.use_env_allocators).
+    One arena instead of one per session: 30 Redwood frames, 2 lanes, peak RSS 473 -> 331-354 MB."""
+    global _shared_arena_registered
+    with _SHARED_ARENA_LOCK:
+        if not _shared_arena_registered:
+            info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+            ort.create_and_register_allocator(info, None)
+            _shared_arena_registered = True
+
+
+def _table_gemms(sessions: dict) -> list:
+    """The sparse stage's two table GEMMs (encoder_conv24_1/2) on these sessions."""
+    return [lambda t, s=sessions[g]: s.run(None, {"table": t})[0] for g in CONV24_GRAPHS]
+
+
+def _chain(files: list, norms: list, has_valid: bool, open_session) -> tuple:
+    """(parts, norms, last_valid or None) of a cut decoder from its split files (parts, then last_valid)."""
+    parts = [open_session(f) for f in files]
+    return parts[:len(norms) + 1], norms, parts[len(norms) + 1] if has_valid else None
+
+
+@dataclass(frozen=True)
+class _Lane:
+    """One worker's 1-thread sessions of the batch graphs, for crop-parallel encode / fuse / decode (each
+    worker takes a contiguous group of the batch's crops through the whole net, with no sync between the
+    graphs: better use of both cores than intra-op threads on batches of a few crops)."""
+
+    encoder: object
+    fusion: object
+    conv24: tuple                 # table GEMMs of encoder_conv24_1/2: table [T, 33] -> taps
+    decoder: object               # the whole decoder graph, or None with a chain
+    chain: tuple | None           # (parts, norms, last_valid) of the cut INT8 decoder, as Nets._decoder_chain
+
+
+def crop_groups(weights: np.ndarray, n_groups: int) -> list[tuple[int, int]]:
+    """Contiguous ranges [(b0, b1)] cutting crops 0..B-1 into min(n_groups, B) non-empty groups of about
+    equal total weight (weights [B] > 0)."""
+    w = np.cumsum(np.asarray(weights, np.float64))
+    k = min(int(n_groups), w.shape[0])
+    cuts = [0]
+    for j in range(1, k):
+        c = int(np.searchsorted(w, w[-1] * j / k)) + 1
+        cuts.append(min(max(c, cuts[-1] + 1), w.shape[0] - (k - j)))
+    cuts.append(w.shape[0])
+    return [(cuts[j], cuts[j + 1]) for j in range(k)]
+
+
 class Nets:
     """Encoder, fusion and decoder sessions of one model folder, created once and warmed up."""
 
     def __init__(self, sessions: dict, manifest: dict, model_dir: Path, precision: str, mlp_sessions=(),
-                 pointnet_sessions=(), decoder_chain=None):
+                 pointnet_sessions=(), decoder_chain=None, lanes=()):
         self._s = sessions
+        # per worker, its _Lane (1-thread sessions of the batch graphs): batches of >= 2 crops are split
+        # into contiguous crop groups, one per lane; without lanes (or for 1 crop) the batch graphs run
+        # on `sessions` (intra-op threads) and the row work splits over the workers
+        self._lanes = list(lanes)
         # (part sessions, CodeNorms between them, the unpadded last part or None) of the cut INT8 decoder,
         # or None: the whole graph
         self._decoder_chain = decoder_chain
@@ -280,18 +342,22 @@ class Nets:
         cols = {i.name: i.shape[-1] for i in self._mlp_s[0].get_inputs()}.get("features")
         self._mlp_feature_cols = cols if isinstance(cols, int) else self.feature_channels
         self._pn_hidden = self._pn_s[0][1].get_inputs()[0].shape[-1] // 2   # block 1 reads [R, 2 hidden]
-        self._conv24 = [lambda t, s=self._s[g]: s.run(None, {"table": t})[0] for g in CONV24_GRAPHS]
+        self._conv24 = _table_gemms(self._s)
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None, precision: str = "int8", threads: int = 2,
              spinning: bool = False, optimization: str = "all", verify: bool = True,
-             split_norms: bool = True) -> "Nets":
+             split_norms: bool = True, crop_parallel: bool = True, shared_arena: bool = True) -> "Nets":
         """Open `model_dir` (default: `default_model_dir()`), verify the manifest hashes, create and
         warm up the sessions. precision: "int8" (static QDQ) or "fp32"; threads: ORT intra-op threads
         (decoder_mlp and the PointNet blocks: that many 1-thread sessions over interleaved chunks instead);
         spinning: let idle ORT threads spin (lower latency, burns CPU); optimization: ORT graph
         optimisation level "basic" | "extended" | "all"; split_norms: run a decoder the manifest lists in
-        `split_graphs` as its parts with the norms in numba (False: its whole graph, the reference)."""
+        `split_graphs` as its parts with the norms in numba (False: its whole graph, the reference);
+        crop_parallel: with threads > 1, also one 1-thread session set of the batch graphs per worker, which
+        takes a group of a batch's crops through encode, fuse and decode (the same floats; False: batches
+        run on intra-op threads); shared_arena: every session allocates from one process-wide CPU arena
+        (onnxruntime's environment allocator) instead of an arena each."""
         import onnxruntime as ort
 
         if precision not in PRECISIONS:
@@ -334,6 +400,9 @@ class Nets:
         # several threads and glibc's heaps fragment; soak (tools/soak.py --max-voxels 400 --threads 2),
         # RSS at frames 0/60/120: arena 365/606/607 MiB (flat after frame 60), no arena 265/850/1303 MiB
         so.enable_cpu_mem_arena = True
+        if shared_arena:
+            _register_shared_arena(ort)
+            so.add_session_config_entry("session.use_env_allocators", "1")
         row_graphs = POINTNET_GRAPHS + ("decoder_mlp",)
 
         def session(g):
@@ -351,11 +420,21 @@ class Nets:
             except (KeyError, TypeError, ValueError) as e:
                 raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: "
                                  f"bad norm ({e})") from e
-            parts = [ort.InferenceSession(str(model_dir / f), so, providers=["CPUExecutionProvider"])
-                     for f in split_files]
-            chain = (parts[:len(norms) + 1], norms, parts[len(norms) + 1] if "last_valid" in split else None)
+            chain = _chain(split_files, norms, "last_valid" in split, lambda f: ort.InferenceSession(
+                str(model_dir / f), so, providers=["CPUExecutionProvider"]))
+        lanes = []
+        if crop_parallel and int(threads) > 1:
+            so.intra_op_num_threads = 1
+            for _ in range(int(threads)):
+                s = {g: session(g) for g in CONV24_GRAPHS + ("encoder", "fusion")
+                     + (("decoder",) if chain is None else ())}
+                lanes.append(_Lane(s["encoder"], s["fusion"], tuple(_table_gemms(s)), s.get("decoder"),
+                                   None if chain is None else _chain(split_files, chain[1], chain[2] is not None,
+                                                                     lambda f: ort.InferenceSession(
+                                                                         str(model_dir / f), so,
+                                                                         providers=["CPUExecutionProvider"]))))
         nets = cls(sessions, manifest, model_dir, precision, [w["decoder_mlp"] for w in workers],
-                   [[w[g] for g in POINTNET_GRAPHS] for w in workers], chain)
+                   [[w[g] for g in POINTNET_GRAPHS] for w in workers], chain, lanes)
         nets._warm_up()
         return nets
 
@@ -363,10 +442,13 @@ class Nets:
         lo = np.zeros((2, 3), np.float32)
         hi = lo + np.float32(self.input_size_m)
         pts = np.full((16, 3), self.input_size_m / 2, np.float32)
-        lat = self.encode(pts, np.arange(16) % 2, lo, hi)
+        lat = self.encode(pts, np.arange(16) % 2, lo, hi)                   # 2 crops: on the lanes, if any
         fused = self.fuse(lat)
         self.decode_grid(fused, lo, hi, lo + 0.1, n=4)
         self.decode_points(fused, lo, hi, np.broadcast_to(pts[:4], (2, 4, 3)))
+        if self._lanes:                                                       # 1 crop: the batch sessions
+            one = self.fuse(self.encode(pts, np.zeros(16, np.int64), lo[:1], hi[:1]))
+            self.decode_grid(one, lo[:1], hi[:1], lo[:1] + 0.1, n=4)
         pos = np.zeros((8, self.feature_channels), np.float32)
         feat = np.ones((8, self._mlp_feature_cols), np.float32)
         for session in self._mlp_s[1:]:
@@ -382,8 +464,38 @@ class Nets:
         """points [N,3] world, crop_index [N] (0..B-1, the crop each point feeds), crop_lo/hi [B,3]
         input-volume bounds -> latents [B,128,6,6,6]. Every point must lie in its crop (bounds inclusive).
         share_cells: run the PointNet once for the cells that overlapping crops share (same result;
-        False runs every (point, crop) pair, as the reference)."""
-        return self.encode_pooled(self.pooled(points, crop_index, crop_lo, crop_hi, share_cells))
+        False runs every (point, crop) pair, as the reference). With lanes, contiguous crop groups (about
+        equal in points + a crop's mean) run the whole encoder on their own worker (the same floats)."""
+        pts, ci, lo, hi = self._encoder_inputs(points, crop_index, crop_lo, crop_hi)
+        b = lo.shape[0]
+        if len(self._lanes) < 2 or b < 2:
+            return self.encode_pooled(self._pooled(*self._occupied_cells(pts, ci, lo, hi, share_cells), b))
+        if np.any(ci[1:] < ci[:-1]):
+            order = np.argsort(ci, kind="stable")
+            pts, ci = pts[order], ci[order]
+        counts = np.bincount(ci, minlength=b)
+        weights = counts + max(counts.mean(), 1.0)
+        groups = crop_groups(weights, ENCODE_GROUPS_PER_LANE * len(self._lanes))
+        queue = sorted(groups, key=lambda g: -weights[g[0]:g[1]].sum())     # largest first
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        out = np.empty((b,) + self.latent_shape, np.float32)
+        lock = threading.Lock()
+
+        def take():
+            with lock:
+                return queue.pop(0) if queue else None
+
+        def work(i, workers):
+            lane = self._lanes[i]
+            for b0, b1 in iter(take, None):
+                p0, p1 = starts[b0], starts[b1]
+                keys, x = self._occupied_cells(pts[p0:p1], ci[p0:p1] - b0, lo[b0:b1], hi[b0:b1], share_cells,
+                                               (self._pn_s[i],))
+                pooled = ss.pooled_stage(keys, x, b1 - b0, *lane.conv24)
+                out[b0:b1] = lane.encoder.run(None, {"pooled": pooled})[0]
+
+        self._run_workers(min(len(self._lanes), len(groups)), work)
+        return out
 
     def pooled(self, points, crop_index, crop_lo, crop_hi, share_cells: bool = True) -> np.ndarray:
         """encode()'s inputs -> the 24^3 stage and maxpool [B,32,12,12,12] (the `encoder` graph's input,
@@ -431,12 +543,13 @@ class Nets:
                              f"{pts[i].tolist()} not in crop {ci[i]} [{lo[ci[i]].tolist()}, {hi[ci[i]].tolist()}]")
         return pts, ci, lo, hi
 
-    def _point_features(self, pts, ci, lo, hi, share_cells: bool):
-        """(PoolingPlan, PointNet features [R,32] of its rows, None without points)."""
+    def _point_features(self, pts, ci, lo, hi, share_cells: bool, pn_sessions=None):
+        """(PoolingPlan, PointNet features [R,32] of its rows, None without points); pn_sessions: the
+        PointNet session sets to run on (default: every worker's)."""
         plan = cp.pooling_plan(pts, ci, lo, hi, share=share_cells)
         if plan.row_point.shape[0] == 0:
             return plan, None
-        return plan, self._pointnet(plan)
+        return plan, self._pointnet(plan, pn_sessions=pn_sessions)
 
     def _run_workers(self, workers: int, work) -> None:
         """work(i, workers) for i in 0..workers-1 on the pool (worker i takes items i::workers); a single
@@ -452,15 +565,17 @@ class Nets:
         stage and the decoder's code norms)."""
         self._run_workers(len(self._pn_s), work)
 
-    def _pointnet(self, plan: cp.PoolingPlan, chunk_rows: int = _PN_CHUNK) -> np.ndarray:
+    def _pointnet(self, plan: cp.PoolingPlan, chunk_rows: int = _PN_CHUNK, pn_sessions=None) -> np.ndarray:
         """PointNet features [R,32] of a plan's rows. Each worker runs its own 1-thread block sessions:
         block 0 over chunks of the unique points, then blocks 1..4 and the poolings between them over
         chunks of whole segments (`cp.row_chunks`), with no sync between blocks. The graphs are row-wise
-        and the pooling per segment, so the chunks give the floats of one call, provided block 0's chunks
-        are multiples of _PN_ALIGN points: its positional encoding's Sin/Cos take a vector path over whole
-        SIMD vectors and a scalar path (other floats) on the tail, so every chunk but the last must be
-        whole vectors (chunks of 333 points differ in the last bit; blocks 1..4 (GEMMs, Relu, Add) take
-        any row count)."""
+        and the pooling per segment, so every chunking gives the same floats, provided block 0 sees whole
+        multiples of _PN_ALIGN points: its positional encoding's Sin/Cos take a vector path over whole
+        SIMD vectors and a scalar path (other floats in the last bit) on a tail, so its chunks are multiples
+        of _PN_ALIGN and the last one is padded to one (with copies of its last point), which puts every
+        point on the vector path, whatever the plan (a crop group's or the batch's); blocks 1..4 (GEMMs,
+        Relu, Add) take any row count."""
+        pn_s = self._pn_s if pn_sessions is None else pn_sessions
         pts = plan.points
         net0 = np.empty((pts.shape[0], self._pn_hidden), np.float32)
         out = np.empty((plan.row_point.shape[0], self.feature_channels), np.float32)
@@ -470,25 +585,28 @@ class Nets:
 
         def block0(i, workers):
             for s, e in spans[i::workers]:
-                net0[s:e] = self._pn_s[i][0].run(None, {"points": pts[s:e]})[0]
+                x = pts[s:e]
+                if (e - s) % _PN_ALIGN:
+                    x = np.concatenate([x, np.repeat(x[-1:], _PN_ALIGN - (e - s) % _PN_ALIGN, axis=0)])
+                net0[s:e] = pn_s[i][0].run(None, {"points": x})[0][:e - s]
 
         def blocks(i, workers):
             for c in chunks[i::workers]:
                 x = cp.pool_concat_chunk(net0, plan.row_point[c.r0:c.r1], c)
                 local = np.arange(c.r1 - c.r0, dtype=np.int64)
-                for j, block in enumerate(self._pn_s[i][1:]):
+                for j, block in enumerate(pn_s[i][1:]):
                     net = block.run(None, {"x": x})[0]
                     if j < len(POINTNET_GRAPHS) - 2:
                         x = cp.pool_concat_chunk(net, local, c)
                 out[c.r0:c.r1] = net
 
-        self._run_workers(min(len(self._pn_s), len(spans)), block0)
-        self._run_workers(min(len(self._pn_s), len(chunks)), blocks)
+        self._run_workers(min(len(pn_s), len(spans)), block0)
+        self._run_workers(min(len(pn_s), len(chunks)), blocks)
         return out
 
-    def _occupied_cells(self, pts, ci, lo, hi, share_cells: bool):
+    def _occupied_cells(self, pts, ci, lo, hi, share_cells: bool, pn_sessions=None):
         """(keys [K] b * 24^3 + cell, scatter-mean features [K,32]) of the occupied grid cells."""
-        plan, net = self._point_features(pts, ci, lo, hi, share_cells)
+        plan, net = self._point_features(pts, ci, lo, hi, share_cells, pn_sessions)
         if net is None:
             return np.zeros(0, np.int64), np.zeros((0, self.feature_channels), np.float32)
         return cp.mean_cells(net, plan)
@@ -507,7 +625,17 @@ class Nets:
     def fuse(self, latent_mean) -> np.ndarray:
         """latent_mean [B,128,6,6,6] (latent_sum / count) -> fused latents [B,128,6,6,6]."""
         z = _f32("latent_mean", latent_mean, self.latent_shape, 5)
-        return self._s["fusion"].run(None, {"latent_mean": z})[0]
+        if len(self._lanes) < 2 or z.shape[0] < 2:
+            return self._s["fusion"].run(None, {"latent_mean": z})[0]
+        groups = crop_groups(np.ones(z.shape[0]), len(self._lanes))
+        out = np.empty_like(z)
+
+        def work(i, workers):
+            b0, b1 = groups[i]
+            out[b0:b1] = self._lanes[i].fusion.run(None, {"latent_mean": z[b0:b1]})[0]
+
+        self._run_workers(len(groups), work)
+        return out
 
     def feature_volume(self, latents) -> np.ndarray:
         """latents [B,128,6,6,6] -> decoder feature volumes [B,32,24,24,24] (a view of the graph's
@@ -515,18 +643,19 @@ class Nets:
         z = _f32("latents", latents, self.latent_shape, 5)
         return self._volume_cl(z)[0].transpose(0, 4, 1, 2, 3)
 
-    def _volume_cl(self, z: np.ndarray, box=None) -> tuple[np.ndarray, int]:
+    def _volume_cl(self, z: np.ndarray, box=None, lane: _Lane | None = None) -> tuple[np.ndarray, int]:
         """Validated latents [B,128,6,6,6] -> (channel-last feature volumes, off): the decoder graph, or its
         parts with the code norms between them (split across the row workers' threads), [B,24,24,24,32]
         and off 0; given box (first, last) voxel indices that the queries read (`_grid_box`), a cut
         decoder with an unpadded last part computes only that cube: [B,S,S,S,32], S = last - first + 1,
-        off = first (the same floats there)."""
-        if self._decoder_chain is None:
-            return self._s["decoder"].run(None, {"latents": z})[0], 0
-        parts, norms, last_valid = self._decoder_chain
+        off = first (the same floats there). lane: run on its sessions, the norms serial in this thread."""
+        chain = self._decoder_chain if lane is None else lane.chain
+        if chain is None:
+            return (self._s["decoder"] if lane is None else lane.decoder).run(None, {"latents": z})[0], 0
+        parts, norms, last_valid = chain
         x = parts[0].run(None, {"latents": z})[0]
         for j, (norm, part) in enumerate(zip(norms, parts[1:])):
-            codes = norm(x, self._split)
+            codes = norm(x, self._split if lane is None else None)
             if j == len(norms) - 1 and last_valid is not None and box is not None \
                     and box[0] >= 1 and box[1] <= self.grid - 2:
                 a, e = box[0] - 1, box[1] + 2                         # the cube grown by the 3^3 conv's radius
@@ -555,24 +684,61 @@ class Nets:
     def _decode(self, z, lo, hi, n_queries: int, chunk_fn, box=None) -> np.ndarray:
         """Logits [B * n_queries] of each crop's queries (inputs from `_crops`): the decoder volume (of
         `box` if given, see `_volume_cl`), then per chunk of _MLP_CHUNK queries
-        chunk_fn(volume_cl, n_full, off, lo, ext, start, stop, feat, pos) (a nogil numba kernel writing
-        the chunk's sampled features and position terms) and decoder_mlp on them. Each 1-thread MLP
-        session has a worker over interleaved chunks, so that one chunk's sampling overlaps another's MLP."""
-        volume_cl, off = self._volume_cl(z, box)
+        chunk_fn(volume_cl, b0, n_full, off, lo, ext, start, stop, feat, pos) (a nogil numba kernel writing
+        the chunk's sampled features and position terms; volume_cl holds crops b0..) and decoder_mlp on
+        them, each worker on its own 1-thread MLP session. With lanes, each worker first computes the volume
+        of its contiguous crop group, then takes the chunks of its group and, once done, helps with the
+        other groups' remaining chunks (no barrier between the volume and the MLP); else the volume of the
+        whole batch comes first and the workers take interleaved chunks (one chunk's sampling overlaps
+        another's MLP)."""
         ext = hi - lo
-        total = lo.shape[0] * n_queries
-        out = np.empty(total, np.float32)
-        chunks = [(s, min(s + _MLP_CHUNK, total)) for s in range(0, total, _MLP_CHUNK)]
+        b = lo.shape[0]
+        out = np.empty(b * n_queries, np.float32)
+        lanes = len(self._lanes) >= 2 and b >= 2
+        groups = crop_groups(np.ones(b), len(self._lanes)) if lanes else [(0, b)]
+        queues = [[(s, min(s + _MLP_CHUNK, b1 * n_queries)) for s in range(b0 * n_queries, b1 * n_queries,
+                                                                           _MLP_CHUNK)] for b0, b1 in groups]
+        if not lanes:
+            volumes = [self._volume_cl(z, box)]
+        else:
+            volumes = [None] * len(groups)
+            ready = [threading.Event() for _ in groups]
+            taken = [0] * len(groups)
+            lock = threading.Lock()
 
-        def work(i, workers):
+        def take(g):
+            with lock:
+                k = taken[g]
+                taken[g] += 1
+            return queues[g][k] if k < len(queues[g]) else None
+
+        def run_chunks(i, g, chunks):
             session = self._mlp_s[i]
             feat = np.empty((_MLP_CHUNK, self._mlp_feature_cols), np.float32)
             pos = np.empty((_MLP_CHUNK, self.feature_channels), np.float32)
-            for s, e in chunks[i::workers]:
-                chunk_fn(volume_cl, self.grid, off, lo, ext, s, e, feat, pos)
+            volume_cl, off = volumes[g]
+            for s, e in chunks:
+                chunk_fn(volume_cl, groups[g][0], self.grid, off, lo, ext, s, e, feat, pos)
                 out[s:e] = session.run(None, {"position": pos[:e - s], "features": feat[:e - s]})[0]
 
-        self._run_workers(min(len(self._mlp_s), len(chunks)), work)
+        def interleaved(i, workers):
+            run_chunks(i, 0, queues[0][i::workers])
+
+        def by_group(i, workers):
+            try:
+                b0, b1 = groups[i]
+                volumes[i] = self._volume_cl(z[b0:b1], box, self._lanes[i])
+            finally:
+                ready[i].set()                      # a failed volume leaves None: the others skip its chunks
+            for g in [i] + [g for g in range(len(groups)) if g != i]:
+                ready[g].wait()
+                if volumes[g] is not None:
+                    run_chunks(i, g, iter(lambda: take(g), None))
+
+        if lanes:
+            self._run_workers(len(groups), by_group)
+        else:
+            self._run_workers(min(len(self._mlp_s), len(queues[0])), interleaved)
         return out
 
     def decode_points(self, latents, crop_lo, crop_hi, queries) -> np.ndarray:
@@ -583,8 +749,8 @@ class Nets:
         crops = self._crops(latents, crop_lo, crop_hi, b)
         terms = self._axis_terms(q.reshape(-1, 3))
 
-        def chunk(volume_cl, n_full, off, lo, ext, s, e, feat, pos):
-            _points_chunk(volume_cl, n_full, off, q, terms, lo, ext, s, e, feat, pos)
+        def chunk(volume_cl, b0, n_full, off, lo, ext, s, e, feat, pos):
+            _points_chunk(volume_cl, b0, n_full, off, q, terms, lo, ext, s, e, feat, pos)
 
         return self._decode(*crops, m, chunk).reshape(b, m)
 
@@ -598,8 +764,8 @@ class Nets:
         axes = grid_axes(qlo, size, n)
         terms = self._axis_terms(np.ascontiguousarray(axes.reshape(b * n, 3)))     # [B n, 3, 32]
 
-        def chunk(volume_cl, n_full, off, lo, ext, s, e, feat, pos):
-            _grid_chunk(volume_cl, n_full, off, axes, terms, lo, ext, s, e, feat, pos)
+        def chunk(volume_cl, b0, n_full, off, lo, ext, s, e, feat, pos):
+            _grid_chunk(volume_cl, b0, n_full, off, axes, terms, lo, ext, s, e, feat, pos)
 
         z, lo, hi = crops
         return self._decode(z, lo, hi, n ** 3, chunk, box=_grid_box(axes, lo, hi - lo, self.grid)).reshape(b, n, n, n)

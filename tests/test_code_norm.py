@@ -143,7 +143,7 @@ def test_cropped_decoder_volume_gives_the_same_logits(random_models_dir):
     """decode_grid on the CPU configuration's query grid (d_q = d_V) reads voxels 1..21 of the 24^3
     volume: the unpadded last part computes only those (same floats); a grid reaching the border
     (boundary interpolation's larger query volume) takes the full volume."""
-    nets = rt.Nets.load(random_models_dir, "int8")
+    nets = rt.Nets.load(random_models_dir, "int8", crop_parallel=False)     # one chain: the batch sessions'
     parts, norms, valid = nets._decoder_chain
     assert valid is not None
     rng = np.random.default_rng(5)
