@@ -58,7 +58,7 @@ _PN_CHUNK = 1024
 # crop groups per lane in a crop-parallel encode, taken from one queue largest first: balances the lanes
 # when the helper thread's work (measured nodes) takes one of the two cores for part of the encode
 ENCODE_GROUPS_PER_LANE = 2
-_PN_ALIGN = 64           # block 0 runs on whole multiples of this many points (see Nets._pointnet)
+_PN_ALIGN = 64           # block 0's chunks start at multiples of this many points (see Nets._pointnet)
 
 
 class ModelError(RuntimeError):
@@ -464,16 +464,20 @@ class Nets:
         """points [N,3] world, crop_index [N] (0..B-1, the crop each point feeds), crop_lo/hi [B,3]
         input-volume bounds -> latents [B,128,6,6,6]. Every point must lie in its crop (bounds inclusive).
         share_cells: run the PointNet once for the cells that overlapping crops share (same result;
-        False runs every (point, crop) pair, as the reference). With lanes, contiguous crop groups (about
-        equal in points + a crop's mean) run the whole encoder on their own worker (the same floats)."""
+        False runs every (point, crop) pair, as the reference). With lanes, the PointNet runs over the whole
+        batch (its row chunks over every worker: crop groups would repeat the points their crops share,
+        +51% rows in 4 groups of a Redwood frame), then contiguous crop groups (about equal in occupied
+        cells + a crop's mean) take the sparse 24^3 stage and the encoder graph on their own lane (the same
+        floats)."""
         pts, ci, lo, hi = self._encoder_inputs(points, crop_index, crop_lo, crop_hi)
         b = lo.shape[0]
+        keys, x = self._occupied_cells(pts, ci, lo, hi, share_cells)
         if len(self._lanes) < 2 or b < 2:
-            return self.encode_pooled(self._pooled(*self._occupied_cells(pts, ci, lo, hi, share_cells), b))
-        if np.any(ci[1:] < ci[:-1]):
-            order = np.argsort(ci, kind="stable")
-            pts, ci = pts[order], ci[order]
-        counts = np.bincount(ci, minlength=b)
+            return self.encode_pooled(self._pooled(keys, x, b))
+        if np.any(keys[1:] < keys[:-1]):
+            order = np.argsort(keys, kind="stable")
+            keys, x = keys[order], x[order]
+        counts = np.bincount(keys // cp.N_CELLS, minlength=b)
         weights = counts + max(counts.mean(), 1.0)
         groups = crop_groups(weights, ENCODE_GROUPS_PER_LANE * len(self._lanes))
         queue = sorted(groups, key=lambda g: -weights[g[0]:g[1]].sum())     # largest first
@@ -488,10 +492,8 @@ class Nets:
         def work(i, workers):
             lane = self._lanes[i]
             for b0, b1 in iter(take, None):
-                p0, p1 = starts[b0], starts[b1]
-                keys, x = self._occupied_cells(pts[p0:p1], ci[p0:p1] - b0, lo[b0:b1], hi[b0:b1], share_cells,
-                                               (self._pn_s[i],))
-                pooled = ss.pooled_stage(keys, x, b1 - b0, *lane.conv24)
+                k0, k1 = starts[b0], starts[b1]
+                pooled = ss.pooled_stage(keys[k0:k1] - b0 * cp.N_CELLS, x[k0:k1], b1 - b0, *lane.conv24)
                 out[b0:b1] = lane.encoder.run(None, {"pooled": pooled})[0]
 
         self._run_workers(min(len(self._lanes), len(groups)), work)
@@ -543,13 +545,12 @@ class Nets:
                              f"{pts[i].tolist()} not in crop {ci[i]} [{lo[ci[i]].tolist()}, {hi[ci[i]].tolist()}]")
         return pts, ci, lo, hi
 
-    def _point_features(self, pts, ci, lo, hi, share_cells: bool, pn_sessions=None):
-        """(PoolingPlan, PointNet features [R,32] of its rows, None without points); pn_sessions: the
-        PointNet session sets to run on (default: every worker's)."""
+    def _point_features(self, pts, ci, lo, hi, share_cells: bool):
+        """(PoolingPlan, PointNet features [R,32] of its rows, None without points)."""
         plan = cp.pooling_plan(pts, ci, lo, hi, share=share_cells)
         if plan.row_point.shape[0] == 0:
             return plan, None
-        return plan, self._pointnet(plan, pn_sessions=pn_sessions)
+        return plan, self._pointnet(plan)
 
     def _run_workers(self, workers: int, work) -> None:
         """work(i, workers) for i in 0..workers-1 on the pool (worker i takes items i::workers); a single
@@ -565,17 +566,15 @@ class Nets:
         stage and the decoder's code norms)."""
         self._run_workers(len(self._pn_s), work)
 
-    def _pointnet(self, plan: cp.PoolingPlan, chunk_rows: int = _PN_CHUNK, pn_sessions=None) -> np.ndarray:
+    def _pointnet(self, plan: cp.PoolingPlan, chunk_rows: int = _PN_CHUNK) -> np.ndarray:
         """PointNet features [R,32] of a plan's rows. Each worker runs its own 1-thread block sessions:
         block 0 over chunks of the unique points, then blocks 1..4 and the poolings between them over
         chunks of whole segments (`cp.row_chunks`), with no sync between blocks. The graphs are row-wise
-        and the pooling per segment, so every chunking gives the same floats, provided block 0 sees whole
-        multiples of _PN_ALIGN points: its positional encoding's Sin/Cos take a vector path over whole
-        SIMD vectors and a scalar path (other floats in the last bit) on a tail, so its chunks are multiples
-        of _PN_ALIGN and the last one is padded to one (with copies of its last point), which puts every
-        point on the vector path, whatever the plan (a crop group's or the batch's); blocks 1..4 (GEMMs,
-        Relu, Add) take any row count."""
-        pn_s = self._pn_s if pn_sessions is None else pn_sessions
+        and the pooling per segment, so the chunks give the floats of one call, provided block 0's chunks
+        are multiples of _PN_ALIGN points: its positional encoding's Sin/Cos take a vector path over whole
+        SIMD vectors and a scalar path (other floats) on the tail, so every chunk but the last must be
+        whole vectors (chunks of 333 points differ in the last bit; blocks 1..4 (GEMMs, Relu, Add) take
+        any row count)."""
         pts = plan.points
         net0 = np.empty((pts.shape[0], self._pn_hidden), np.float32)
         out = np.empty((plan.row_point.shape[0], self.feature_channels), np.float32)
@@ -585,28 +584,25 @@ class Nets:
 
         def block0(i, workers):
             for s, e in spans[i::workers]:
-                x = pts[s:e]
-                if (e - s) % _PN_ALIGN:
-                    x = np.concatenate([x, np.repeat(x[-1:], _PN_ALIGN - (e - s) % _PN_ALIGN, axis=0)])
-                net0[s:e] = pn_s[i][0].run(None, {"points": x})[0][:e - s]
+                net0[s:e] = self._pn_s[i][0].run(None, {"points": pts[s:e]})[0]
 
         def blocks(i, workers):
             for c in chunks[i::workers]:
                 x = cp.pool_concat_chunk(net0, plan.row_point[c.r0:c.r1], c)
                 local = np.arange(c.r1 - c.r0, dtype=np.int64)
-                for j, block in enumerate(pn_s[i][1:]):
+                for j, block in enumerate(self._pn_s[i][1:]):
                     net = block.run(None, {"x": x})[0]
                     if j < len(POINTNET_GRAPHS) - 2:
                         x = cp.pool_concat_chunk(net, local, c)
                 out[c.r0:c.r1] = net
 
-        self._run_workers(min(len(pn_s), len(spans)), block0)
-        self._run_workers(min(len(pn_s), len(chunks)), blocks)
+        self._run_workers(min(len(self._pn_s), len(spans)), block0)
+        self._run_workers(min(len(self._pn_s), len(chunks)), blocks)
         return out
 
-    def _occupied_cells(self, pts, ci, lo, hi, share_cells: bool, pn_sessions=None):
+    def _occupied_cells(self, pts, ci, lo, hi, share_cells: bool):
         """(keys [K] b * 24^3 + cell, scatter-mean features [K,32]) of the occupied grid cells."""
-        plan, net = self._point_features(pts, ci, lo, hi, share_cells, pn_sessions)
+        plan, net = self._point_features(pts, ci, lo, hi, share_cells)
         if net is None:
             return np.zeros(0, np.int64), np.zeros((0, self.feature_channels), np.float32)
         return cp.mean_cells(net, plan)

@@ -1,7 +1,8 @@
 """Crop-parallel lanes (Nets.load(crop_parallel=True), the default with threads > 1): each worker takes
-contiguous crop groups through encode, fuse and decode on its own 1-thread sessions. They must give
-exactly the floats of the intra-op-threaded batch path, for any batch size and crop order, and a failure
-in one lane must surface as an error, not a hang."""
+contiguous crop groups through the encoder's sparse stage and 12^3/6^3 graph, the fusion net and the
+decoder on its own 1-thread sessions. They must give exactly the floats of the intra-op-threaded batch
+path, for any batch size and crop order, and a failure in one lane must surface as an error, not a
+hang."""
 
 from __future__ import annotations
 
@@ -37,22 +38,6 @@ def test_crop_groups_are_contiguous_balanced_and_never_empty():
         g = rt.crop_groups(w, 3)
         assert g[0][0] == 0 and g[-1][1] == 9 and all(a < b for a, b in g)
         assert all(g[k][1] == g[k + 1][0] for k in range(len(g) - 1))
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_crop_groups_cell_features_are_the_batchs(pair, seed):
-    """The encoder's scatter-mean cell features of two crop groups, each with its own pooling plan and
-    PointNet chunks, are exactly the whole batch's (block 0 pads every chunk to whole SIMD vectors: with
-    a scalar tail, seeds 0 and 1 differed by up to 1.2e-7)."""
-    _, batch = pair
-    pts, ci, lo, hi = _frame(seed)
-    k = lo.shape[0] // 2
-    m = ci < k
-    keys, x = batch._occupied_cells(pts, ci, lo, hi, True)
-    a = batch._occupied_cells(pts[m], ci[m], lo[:k], hi[:k], True, (batch._pn_s[0],))
-    b = batch._occupied_cells(pts[~m], ci[~m] - k, lo[k:], hi[k:], True, (batch._pn_s[1],))
-    assert np.array_equal(np.concatenate([a[0], b[0] + k * 24 ** 3]), keys)
-    assert np.array_equal(np.concatenate([a[1], b[1]]), x)
 
 
 @pytest.mark.parametrize("n_crops", [1, 2, 3, 7])

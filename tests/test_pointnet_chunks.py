@@ -37,9 +37,7 @@ def _plans():
 def _single_session(blocks, plan):
     whole = cp.RowChunk(0, len(plan.row_point), plan.seg_start)
     rows = np.arange(len(plan.row_point), dtype=np.int64)
-    pts = plan.points                       # block 0 on whole SIMD vectors (padded), as Nets._pointnet
-    pad = -pts.shape[0] % rt._PN_ALIGN
-    net = blocks[0].run(None, {"points": np.concatenate([pts, np.repeat(pts[-1:], pad, axis=0)])})[0][:pts.shape[0]]
+    net = blocks[0].run(None, {"points": plan.points})[0]
     for i, block in enumerate(blocks[1:]):
         net = block.run(None, {"x": cp.pool_concat_chunk(net, plan.row_point if i == 0 else rows, whole)})[0]
     return net
