@@ -38,7 +38,10 @@ UNKNOWN = int(qry.UNKNOWN)
 FREE = int(qry.FREE)
 OCCUPIED = int(qry.OCCUPIED)
 
-DECODE_CHUNK = 8  # voxels per fusion+decoder call
+# most voxels per fusion+decoder call; a frame's dirty voxels go in calls of about equal size
+# (`_decode_batches`): 9 voxels as 8 + 1 left the single voxel off the crop lanes (Nets: a batch of 1 runs
+# on intra-op threads); up to 16 in one call gives each of 2 lanes up to 8
+DECODE_CHUNK = 16
 MAX_VOXELS_PER_RAY = 4096
 STAGES = ("sample", "bin", "allocate", "measure", "encode", "fuse", "decode", "blend_summary", "publish")
 
@@ -268,8 +271,7 @@ class Edge:
         e = m.band_nodes
         dirty = m.dirty_dense(limit)
         out_q = []
-        for c in range(0, dirty.shape[0], DECODE_CHUNK):
-            d = dirty[c:c + DECODE_CHUNK]
+        for d in _decode_batches(dirty):
             t0 = time.perf_counter()
             fused = self.nets.fuse(m.latent_mean(d))
             self._tick("fuse", t0)
@@ -406,8 +408,7 @@ class Edge:
             slots = self.map.slots_of(uniq)
             dense = np.where(slots >= 0, self.map.dense[np.maximum(slots, 0)], -1)
             ok = np.flatnonzero((dense >= 0) & (self.map.count[np.maximum(dense, 0)] > 0))
-            for c in range(0, ok.shape[0], DECODE_CHUNK):
-                u = ok[c:c + DECODE_CHUNK]
+            for u in _decode_batches(ok):
                 d = dense[u].astype(np.int64)
                 fused = self.nets.fuse(self.map.latent_mean(d))
                 _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(uniq[u]), self._origin, cfg.voxel_size_m,
@@ -537,6 +538,11 @@ class Edge:
     def _add_time(self, stage: str, seconds: float) -> None:
         self._time_s[stage] += seconds
         self._time_n[stage] += 1
+
+
+def _decode_batches(idx: np.ndarray) -> list[np.ndarray]:
+    """idx [N] in consecutive batches of at most DECODE_CHUNK, about equal in size (none empty)."""
+    return np.array_split(idx, -(-idx.shape[0] // DECODE_CHUNK)) if idx.shape[0] else []
 
 
 def _timed(fn, *args):
