@@ -55,8 +55,8 @@ _MLP_CHUNK = 2048        # query points per decoder_mlp call: keeps its 32-wide 
 # cache-resident through the 5 blocks. 30 Redwood frames (12.6k rows each), 1 worker, shared 2-core
 # machine (tools/bench_pointnet.py): 16-20 ms/frame at 512-1024 rows, 25-35 in one call per block
 _PN_CHUNK = 1024
-# crop groups per lane in a crop-parallel encode, taken from one queue largest first: balances the lanes
-# when the helper thread's work (measured nodes) takes one of the two cores for part of the encode
+# crop groups per lane in a crop-parallel encode's sparse stage + 12^3/6^3 graph, taken from one queue
+# largest first: balances the lanes when the helper thread's work (measured nodes) takes a core for a while
 ENCODE_GROUPS_PER_LANE = 2
 _PN_ALIGN = 64           # block 0's chunks start at multiples of this many points (see Nets._pointnet)
 
@@ -405,8 +405,11 @@ class Nets:
             so.add_session_config_entry("session.use_env_allocators", "1")
         row_graphs = POINTNET_GRAPHS + ("decoder_mlp",)
 
+        def file_session(name):             # with `so` as it is at the call (its thread count changes below)
+            return ort.InferenceSession(str(model_dir / name), so, providers=["CPUExecutionProvider"])
+
         def session(g):
-            return ort.InferenceSession(str(model_dir / files[g]), so, providers=["CPUExecutionProvider"])
+            return file_session(files[g])
 
         sessions = {g: session(g) for g in GRAPHS if g not in row_graphs}
         so.intra_op_num_threads = 1
@@ -420,8 +423,7 @@ class Nets:
             except (KeyError, TypeError, ValueError) as e:
                 raise ModelError(f"{model_dir / MANIFEST_NAME}: split_graphs.{precision}.decoder: "
                                  f"bad norm ({e})") from e
-            chain = _chain(split_files, norms, "last_valid" in split, lambda f: ort.InferenceSession(
-                str(model_dir / f), so, providers=["CPUExecutionProvider"]))
+            chain = _chain(split_files, norms, "last_valid" in split, file_session)
         lanes = []
         if crop_parallel and int(threads) > 1:
             so.intra_op_num_threads = 1
@@ -430,9 +432,7 @@ class Nets:
                      + (("decoder",) if chain is None else ())}
                 lanes.append(_Lane(s["encoder"], s["fusion"], tuple(_table_gemms(s)), s.get("decoder"),
                                    None if chain is None else _chain(split_files, chain[1], chain[2] is not None,
-                                                                     lambda f: ort.InferenceSession(
-                                                                         str(model_dir / f), so,
-                                                                         providers=["CPUExecutionProvider"]))))
+                                                                     file_session)))
         nets = cls(sessions, manifest, model_dir, precision, [w["decoder_mlp"] for w in workers],
                    [[w[g] for g in POINTNET_GRAPHS] for w in workers], chain, lanes)
         nets._warm_up()
