@@ -68,10 +68,13 @@ def test_a_killed_soak_keeps_its_frames(tmp_path):
 @pytest.mark.slow
 def test_bounded_soak_keeps_rss_flat(tmp_path):
     bound = 300
-    r = subprocess.run(SOAK + ["--frames", "1500", "--out", str(tmp_path), "--max-voxels", str(bound), "--lap-s", "10"],
-                       capture_output=True, text=True, timeout=6 * 3600)
+    # 2 ORT threads, the runtime's default: the crop lanes and the shared arena, as a user runs them
+    r = subprocess.run(SOAK + ["--frames", "1500", "--out", str(tmp_path), "--max-voxels", str(bound), "--lap-s", "10",
+                               "--threads", "2"], capture_output=True, text=True, timeout=6 * 3600)
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads(r.stdout.strip().splitlines()[-1])
-    assert s["frames"] == 1500 and s["voxels_evicted_total"] > 0
+    assert s["frames"] == 1500 and s["voxels_evicted_total"] > 0 and s["threads"] == 2
     assert s["voxels_allocated_max"] <= bound
-    assert abs(s["rss_slope_mib_per_1000_frames_second_half"]) < 20.0, s
+    # a leak grows; RSS may fall once the map is at its bound (glibc returns freed heap: -27 MiB per 1000
+    # frames in session 7's 2-thread run)
+    assert s["rss_slope_mib_per_1000_frames_second_half"] < 20.0, s
