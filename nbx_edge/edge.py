@@ -11,8 +11,9 @@ on a writer lock); any number of threads may query (``occupancy``/``is_free``/``
 numba kernels release the GIL); each frame's result is published under a short lock, so queries
 never wait for a frame and always see the last complete state. ``set_tau_occ`` may be called from
 any thread (it swaps the threshold under the query lock). Within a frame, one helper thread runs the
-ray carving beside the binning and the measured-node search beside the encoder (pure nogil
-kernels; the writer collects them before anything they read changes).
+ray carving and most of the returns' voxel keys beside the binning, half of the depth projection,
+and the measured-node search beside the encoder (pure nogil kernels; the writer collects them before
+anything they read changes).
 """
 
 from __future__ import annotations
@@ -184,13 +185,19 @@ class Edge:
                                  "from lattice_origin_net_m)")
         carve = (self._helper.submit(geo.carve_rays, pts, sensor_net, self._origin, cfg.voxel_size_m,
                                      MAX_VOXELS_PER_RAY) if cfg.carve_free_space and pts.shape[0] else None)
+        returns = pts if returns is None else returns
+        # the returns' voxel keys in two row blocks: the helper's after its carving (about 2 ms of the
+        # stage's 13 on Redwood), this thread's after the binning; the union is the same key set
+        cut = returns.shape[0] * 7 // 10
+        head = self._helper.submit(geo.voxel_keys_of_points, returns[:cut], self._origin, cfg.voxel_size_m)
         try:
             keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
                                                             cfg.input_size_m, cfg.voxel_update_threshold)
-            returns = pts if returns is None else returns
-            hit_keys = geo.voxel_keys_of_points(returns, self._origin, cfg.voxel_size_m)
+            tail_keys = geo.voxel_keys_of_points(returns[cut:], self._origin, cfg.voxel_size_m)
         finally:
             carve_keys = carve.result() if carve is not None else np.empty(0, np.int64)
+            head_keys = head.result()
+        hit_keys = np.union1d(head_keys, tail_keys)
         self._tick("bin", t0)
         t0 = time.perf_counter()
         with self._query_lock:
