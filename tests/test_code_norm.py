@@ -76,7 +76,8 @@ def test_code_norm_refuses_bad_specs_and_inputs():
 def test_split_decoder_equals_whole_graph(random_models_dir):
     """The export cuts the INT8 decoder at its 3 code-fed norms; the parts with the numba norms give the
     whole graph's feature volumes but where a code sits at a rounding near-tie (exact statistics here,
-    float32 sums of squares in onnxruntime): here none, in general a few per million."""
+    float32 sums of squares in onnxruntime, whose order depends on the CPU's vector width): here none
+    on an AVX-512 Xeon, 34 in 1.3M codes on an AVX2 EPYC (2 per mille of the logits, by <= 0.008)."""
     m = json.loads((random_models_dir / "manifest.json").read_text())
     split = m["split_graphs"]["int8"]["decoder"]
     assert len(split["parts"]) == 4 and len(split["norms"]) == 3
@@ -92,7 +93,7 @@ def test_split_decoder_equals_whole_graph(random_models_dir):
     assert np.mean(a != b) < 1e-4 and np.abs(a - b).max() <= 0.05 * np.abs(a).max()
     lo = np.zeros((3, 3), np.float32)
     la, lb = whole.decode_grid(z, lo, lo + 1.2, lo + 0.1, n=9), cut.decode_grid(z, lo, lo + 1.2, lo + 0.1, n=9)
-    assert np.mean(la != lb) < 1e-3 and np.abs(la - lb).max() < 0.1
+    assert np.mean(la != lb) < 1e-2 and np.abs(la - lb).max() < 0.1
     assert rt.Nets.load(random_models_dir, "fp32")._decoder_chain is None     # fp32 has no split
 
 

@@ -67,7 +67,9 @@ def test_latent_sum_and_fusion(nets, golden):
         assert _maxerr(total[0], golden[f"c{j}_latent_sum"]) <= 1e-4
         assert len(_crop_frames(golden, j)) == golden[f"c{j}_count"]
         mean = torch.from_numpy(golden[f"c{j}_latent_sum"])[None] / float(golden[f"c{j}_count"])
-        assert _maxerr(fusion(mean)[0], golden[f"c{j}_latent_fused"]) <= 1e-5
+        # the golden machine's conv kernels gave the golden values exactly; another CPU's sum order
+        # over the 3456 terms of a tap differs by a few ulps (values reach +-44: ulp 3.8e-6)
+        assert _maxerr(fusion(mean)[0], golden[f"c{j}_latent_fused"]) <= 5e-5
 
 
 @pytest.mark.parametrize("j", CROPS)
