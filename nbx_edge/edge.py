@@ -94,14 +94,27 @@ class Edge:
         geo.bin_points(pts, self._origin, cfg.voxel_size_m, cfg.input_size_m, cfg.voxel_update_threshold)
         geo.voxel_keys_of_points(pts, self._origin, cfg.voxel_size_m)
         geo.carve_rays(pts, np.zeros(3), self._origin, cfg.voxel_size_m, 8)
-        depth = np.zeros((2, 2), np.uint16)
-        pix = geo.valid_pixels(depth, 1000.0, 0.0, 3.0)
-        geo.valid_pixels(depth.astype(np.float32), 1.0, 0.0, 3.0)
-        geo.voxel_keys_of_points(geo.depth_points(depth, pix, 1000.0, 1.0, 1.0, 0.0, 0.0, np.eye(4)), self._origin,
+        buf = np.empty((1, 3), np.float64)
+        for depth in (np.ones((2, 2), np.uint16), np.ones((2, 2), np.float32)):   # integrate's two depth types
+            pix = geo.valid_pixels(depth, 1.0, 0.0, 3.0)
+            geo.depth_points_into(depth, pix[:1], 1.0, 1.0, 1.0, 0.0, 0.0, np.eye(4), buf, 0, 1)
+        geo.voxel_keys_of_points(geo.depth_points(depth, pix, 1.0, 1.0, 1.0, 0.0, 0.0, np.eye(4)), self._origin,
                                  cfg.voxel_size_m)
         geo.sample_without_replacement(4, 2, 0)
+        for p in (pts, buf):                                     # integrate_points' float32 or float64 input
+            geo.transform_points_f32(np.eye(4), p)
+        geo.transform_points_f64(np.eye(4), buf)
+        ijk = geo.unpack_keys(np.zeros(1, np.int64))
+        geo.pack_keys(ijk)
+        geo.voxel_bounds(ijk, self._origin, cfg.voxel_size_m, cfg.input_size_m)
         scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes)
-        scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64))
+        scratch.allocate(np.zeros(1, np.int64))                # its hash insert and lookup
+        scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64), hit_nodes=np.zeros(1, np.int64))
+        if scratch.band_nodes >= 0:                            # boundary interpolation's blending
+            boundary.neighbours_to_reblend(ijk, scratch.table_keys, scratch.table_slots, scratch.dense,
+                                           scratch.has_raw)
+            boundary.blend(ijk[:0], scratch.table_keys, scratch.table_slots, scratch.dense, scratch.has_raw,
+                           scratch.raw_ext, self._n, scratch.band_nodes, 0.5)
         maps = scratch.query_arrays()
         seg = np.zeros((1, 2, 3))
         qry.is_free_batch(maps, seg, 0.1, False, self._origin, self._spacing, self._n, self._thr_q)
@@ -168,7 +181,7 @@ class Edge:
             raise ValueError(f"sensor_origin must be 3 finite numbers, got {sensor_origin!r}")
         with self._write_lock:
             pts_net = geo.transform_points_f32(self._T_net_map, np.ascontiguousarray(pts))
-            o_net = geo.transform_points_f64(self._T_net_map, origin[None])[0]
+            o_net = geo.transform_points_f64(self._T_net_map, np.ascontiguousarray(origin[None]))[0]
             return self._integrate_net(pts_net, o_net, stamp)
 
     def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None) -> dict:
@@ -369,7 +382,7 @@ class Edge:
         if seg.ndim != 3 or seg.shape[1:] != (2, 3) or not np.all(np.isfinite(seg)):
             raise ValueError(f"segments must be a finite [N,2,3] array, got shape {seg.shape}")
         radius = _checked_radius(radius)
-        sn = geo.transform_points_f64(self._T_net_map, seg.reshape(-1, 3)).reshape(seg.shape)
+        sn = geo.transform_points_f64(self._T_net_map, np.ascontiguousarray(seg.reshape(-1, 3))).reshape(seg.shape)
         with self._query_lock:
             return qry.is_free_batch(self.map.query_arrays(), sn, radius, bool(unknown_is_free),
                                      self._origin, self._spacing, self._n, self._thr_q)
@@ -392,7 +405,7 @@ class Edge:
         step = self._spacing if step_m is None else float(step_m)
         if not (max_range_m > 0 and step > 0 and math.isfinite(max_range_m) and math.isfinite(step)):
             raise ValueError(f"max_range_m and step_m must be positive, got {max_range_m}, {step_m}")
-        on = geo.transform_points_f64(self._T_net_map, o[None])[0]
+        on = geo.transform_points_f64(self._T_net_map, np.ascontiguousarray(o[None]))[0]
         dn = (d / norms[:, None]) @ self._T_net_map[:3, :3].T
         with self._query_lock:
             return qry.ray_ranges(self.map.query_arrays(), on, np.ascontiguousarray(dn), float(max_range_m), step,
