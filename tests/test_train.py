@@ -55,6 +55,24 @@ def test_shipped_configs_parse():
         assert {cfg["train"]["train_split"], cfg["train"]["val_split"]} <= set(data.splits)
 
 
+def test_amp_auto_is_bf16_only_where_it_runs_natively(monkeypatch):
+    """`amp: auto` (the shipped configs) autocasts to bf16 only where oneDNN / CUDA run it natively: on an
+    AVX2 CPU emulated bf16 made a backbone step 40x slower than fp32."""
+    cpu = torch.device("cpu")
+    for native in (True, False):
+        monkeypatch.setattr(common, "fast_bf16", lambda dev, native=native: native)
+        assert common.amp_dtype_for("auto", cpu) == (torch.bfloat16 if native else None)
+        assert common.amp_dtype_for("bf16", cpu) == torch.bfloat16     # asked for explicitly: kept
+        assert common.amp_dtype_for("none", cpu) is None
+    monkeypatch.undo()
+    assert common.fast_bf16(cpu) == bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    assert common.get_runtime(amp="auto").amp_dtype == common.amp_dtype_for("auto", cpu)
+    with pytest.raises(ValueError, match="amp must be auto, bf16, fp16, none; got 'bfloat16'"):
+        common.amp_dtype_for("bfloat16", cpu)
+    for stage in ("backbone", "backbone_dilated", "fusion", "fusion_dilated"):
+        assert common.load_config(CONFIGS / f"{stage}.yaml")["amp"] == "auto"
+
+
 def test_voxel_members_match_brute_force():
     cfg = C.CropConfig()
     p = np.random.default_rng(0).uniform(-2.5, 2.5, (3000, 3))

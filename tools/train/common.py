@@ -53,8 +53,33 @@ class Runtime:
         return torch.autocast(self.device.type, dtype=self.amp_dtype)
 
 
-def get_runtime(threads: int | None = None, amp: str = "bf16", device: str = "auto") -> Runtime:
-    """Device / DDP setup from the environment torchrun sets (WORLD_SIZE, RANK, LOCAL_RANK)."""
+AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "none": None}
+
+
+def fast_bf16(dev: torch.device) -> bool:
+    """Whether bf16 autocast runs natively on dev: a CUDA GPU with bf16, or a CPU whose oneDNN has bf16
+    kernels (AVX-512 / AMX). Elsewhere torch emulates it: on a 2-core AVX2 EPYC a backbone step took
+    55 s under bf16 against 1.3 s in fp32 (`python -m tools.train.profile_step`)."""
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def amp_dtype_for(amp: str, dev: torch.device) -> torch.dtype | None:
+    """Autocast dtype of a config's `amp`: bf16 | fp16 | none, or auto (bf16 where `fast_bf16`, else none)."""
+    if amp == "auto":
+        return torch.bfloat16 if fast_bf16(dev) else None
+    if amp not in AMP_DTYPES:
+        raise ValueError(f"amp must be auto, {', '.join(AMP_DTYPES)}; got {amp!r}")
+    return AMP_DTYPES[amp]
+
+
+def get_runtime(threads: int | None = None, amp: str = "auto", device: str = "auto") -> Runtime:
+    """Device / DDP setup from the environment torchrun sets (WORLD_SIZE, RANK, LOCAL_RANK); amp as
+    `amp_dtype_for`."""
     if threads:
         torch.set_num_threads(int(threads))
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -70,8 +95,7 @@ def get_runtime(threads: int | None = None, amp: str = "bf16", device: str = "au
             raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
         if not torch.distributed.is_initialized():
             torch.distributed.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
-    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "none": None}[amp]
-    return Runtime(dev, rank, world, amp_dtype)
+    return Runtime(dev, rank, world, amp_dtype_for(amp, dev))
 
 
 def shutdown(rt: Runtime) -> None:

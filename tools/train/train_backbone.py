@@ -132,7 +132,9 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
     """Run stage 1 until max_steps or the time budget; returns the final training state."""
     tc = cfg["train"]
     data = get_data_config(cfg)
-    rt = common.get_runtime(cfg.get("threads"), cfg.get("amp", "bf16"), cfg.get("device", "auto"))
+    rt = common.get_runtime(cfg.get("threads"), cfg.get("amp", "auto"), cfg.get("device", "auto"))
+    if progress and rt.is_main:
+        print(f"device {rt.device}, autocast {rt.amp_dtype or 'off (fp32)'}")
     out = Path(out_dir or cfg.get("out_dir", "runs/backbone"))
     max_steps = max_steps if max_steps is not None else tc.get("max_steps")
     seed = int(cfg.get("seed", 0))

@@ -9,7 +9,7 @@ stage: backbone
 seed: 0
 out_dir: runs/backbone_dilated
 threads: 2            # torch CPU threads (ignored on GPU)
-amp: bf16             # autocast dtype: bf16 | fp16 | none
+amp: auto             # autocast dtype: auto (bf16 where the device runs it natively, else fp32) | bf16 | fp16 | none
 device: auto          # auto = cuda when available, else cpu
 data:
   root: runs/data_dilated

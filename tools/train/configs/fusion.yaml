@@ -6,7 +6,7 @@ stage: fusion
 seed: 0
 out_dir: runs/fusion
 threads: 2
-amp: bf16
+amp: auto             # autocast dtype: auto (bf16 where the device runs it natively, else fp32) | bf16 | fp16 | none
 device: auto
 # first existing one is the frozen backbone
 backbone_checkpoints: [runs/backbone/best.pt, runs/backbone/last.pt, models/default/checkpoints/backbone.pt]
