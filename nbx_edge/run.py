@@ -215,13 +215,18 @@ class Runner:
         cfg, opt = self.cfg, self.opt
         self.intrinsics = cfg.camera.get_intrinsics()
         self.T_body_cam = cfg.camera.get_T_body_cam()
+        t0 = time.perf_counter()
         if opt.edge is not None:
             self.edge = opt.edge
-        elif opt.load:
-            log.info("resuming map %s", opt.load)
-            self.edge = Edge.load(opt.load, models=opt.models)
         else:
-            self.edge = Edge(cfg.edge, models=opt.models)
+            log.info("loading the models and compiling the kernels (the first start after an install "
+                     "compiles for about 35 s on 2 cores; later starts load numba's cache)")
+            if opt.load:
+                log.info("resuming map %s", opt.load)
+                self.edge = Edge.load(opt.load, models=opt.models)
+            else:
+                self.edge = Edge(cfg.edge, models=opt.models)
+            log.info("map ready in %.1f s", time.perf_counter() - t0)
         self.source = ReopeningSource(get_source(opt.depth, width=cfg.camera.width, height=cfg.camera.height,
                                                  depth_scale_m=cfg.camera.depth_scale_m,
                                                  replay_rate_hz=cfg.run.replay_rate_hz))
