@@ -28,7 +28,33 @@ import numpy as np
 
 from nbx_edge.config import REDWOOD_T_NET_WORLD, EdgeConfig
 
-REPORTED_REFERENCE = {"encode_fps": 5.8, "decode_voxels_per_s": 14.7, "overall_fps": 1.37}
+REPORTED_REFERENCE = {"encode_fps": 5.8, "decode_voxels_per_s": 14.7, "overall_fps": 1.37,
+                      "machine": "2-core Xeon with AVX-512 (architecture notes, section 6)"}
+ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile")
+
+
+def machine() -> dict:
+    """The CPU the figures come from (model and the vector ISA flags the ORT kernels pick by) and the
+    runtime library versions: figures of different CPUs are not comparable."""
+    import platform
+
+    import numba
+    import onnxruntime
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    return {"cpu": model, "cpu_count": os.cpu_count(), "isa": [f for f in ISA_FLAGS if f in flags],
+            "onnxruntime": onnxruntime.__version__, "numba": numba.__version__, "numpy": np.__version__}
 GOALS = {"overall_fps": 10.0, "encode_fps": 30.0, "decode_voxels_per_s": 150.0, "is_free_us_p99": 50.0}
 DEFAULT_REDWOOD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "redwood_apartment_13k"
 
@@ -207,7 +233,8 @@ def run_bench(data=None, frames: int = 100, models=None, precision: str = "int8"
     out["loadavg_start"] = [round(x, 2) for x in load_start]
     out["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
     out["cpu_count"] = os.cpu_count()
-    out["reference_pytorch_here"] = REPORTED_REFERENCE
+    out["machine"] = machine()
+    out["reference_pytorch"] = REPORTED_REFERENCE
     out["goals"] = GOALS
     text = json.dumps(out, indent=2)
     print(text)

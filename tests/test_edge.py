@@ -451,6 +451,11 @@ def test_no_torn_state_under_concurrent_queries(nets, sim):
 
 
 def test_bench_json(sim, random_models_dir, tmp_path, capsys):
+    import os
+
+    import onnxruntime
+
+    from nbx_edge import bench
     from nbx_edge.bench import run_bench
     from nbx_edge.dataset import write_redwood_folder
 
@@ -467,3 +472,7 @@ def test_bench_json(sim, random_models_dir, tmp_path, capsys):
         assert out[k] is not None, k
     assert out["frames"] == 2 and out["scalar_equals_batch"] and out["voxels_encoded_per_frame"] > 0
     assert out["is_free_true_segments"] > 0 and out["is_free_true_us_p99"] >= out["is_free_true_us_p50"] > 0
+    m = out["machine"]                                  # figures of different CPUs are not comparable
+    assert m["cpu"] and m["cpu_count"] == os.cpu_count() and set(m["isa"]) <= set(bench.ISA_FLAGS)
+    assert m["onnxruntime"] == onnxruntime.__version__
+    assert "machine" in out["reference_pytorch"]
