@@ -30,6 +30,8 @@ from nbx_edge.config import REDWOOD_T_NET_WORLD, EdgeConfig
 
 REPORTED_REFERENCE = {"encode_fps": 5.8, "decode_voxels_per_s": 14.7, "overall_fps": 1.37,
                       "machine": "2-core Xeon with AVX-512 (architecture notes, section 6)"}
+GOALS = {"overall_fps": 10.0, "encode_fps": 30.0, "decode_voxels_per_s": 150.0, "is_free_us_p99": 50.0}
+DEFAULT_REDWOOD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "redwood_apartment_13k"
 ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile")
 
 
@@ -55,8 +57,6 @@ def machine() -> dict:
         pass
     return {"cpu": model, "cpu_count": os.cpu_count(), "isa": [f for f in ISA_FLAGS if f in flags],
             "onnxruntime": onnxruntime.__version__, "numba": numba.__version__, "numpy": np.__version__}
-GOALS = {"overall_fps": 10.0, "encode_fps": 30.0, "decode_voxels_per_s": 150.0, "is_free_us_p99": 50.0}
-DEFAULT_REDWOOD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "redwood_apartment_13k"
 
 
 def world_config(folder: Path, world: str | None) -> dict:
