@@ -98,8 +98,7 @@ class Edge:
         for depth in (np.ones((2, 2), np.uint16), np.ones((2, 2), np.float32)):   # integrate's two depth types
             pix = geo.valid_pixels(depth, 1.0, 0.0, 3.0)
             geo.depth_points_into(depth, pix[:1], 1.0, 1.0, 1.0, 0.0, 0.0, np.eye(4), buf, 0, 1)
-        geo.voxel_keys_of_points(geo.depth_points(depth, pix, 1.0, 1.0, 1.0, 0.0, 0.0, np.eye(4)), self._origin,
-                                 cfg.voxel_size_m)
+        geo.voxel_keys_of_points(buf, self._origin, cfg.voxel_size_m)          # integrate's float64 returns
         geo.sample_without_replacement(4, 2, 0)
         for p in (pts, buf):                                     # integrate_points' float32 or float64 input
             geo.transform_points_f32(np.eye(4), p)
