@@ -55,7 +55,7 @@ def machine() -> dict:
                     break
     except OSError:
         pass
-    return {"cpu": model, "cpu_count": os.cpu_count(), "isa": [f for f in ISA_FLAGS if f in flags],
+    return {"cpu": model, "isa": [f for f in ISA_FLAGS if f in flags],
             "onnxruntime": onnxruntime.__version__, "numba": numba.__version__, "numpy": np.__version__}
 
 

@@ -473,6 +473,6 @@ def test_bench_json(sim, random_models_dir, tmp_path, capsys):
     assert out["frames"] == 2 and out["scalar_equals_batch"] and out["voxels_encoded_per_frame"] > 0
     assert out["is_free_true_segments"] > 0 and out["is_free_true_us_p99"] >= out["is_free_true_us_p50"] > 0
     m = out["machine"]                                  # figures of different CPUs are not comparable
-    assert m["cpu"] and m["cpu_count"] == os.cpu_count() and set(m["isa"]) <= set(bench.ISA_FLAGS)
+    assert m["cpu"] and out["cpu_count"] == os.cpu_count() and set(m["isa"]) <= set(bench.ISA_FLAGS)
     assert m["onnxruntime"] == onnxruntime.__version__
     assert "machine" in out["reference_pytorch"]
