@@ -32,6 +32,8 @@ REPORTED_REFERENCE = {"encode_fps": 5.8, "decode_voxels_per_s": 14.7, "overall_f
                       "machine": "2-core Xeon with AVX-512 (architecture notes, section 6)"}
 GOALS = {"overall_fps": 10.0, "encode_fps": 30.0, "decode_voxels_per_s": 150.0, "is_free_us_p99": 50.0}
 DEFAULT_REDWOOD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "redwood_apartment_13k"
+ENCODE_STAGES = ("sample", "bin", "allocate", "encode")  # Edge stages that encode_fps counts
+DECODE_STAGES = ("fuse", "decode")                      # and decode_voxels_per_s
 ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile")
 
 
@@ -116,8 +118,8 @@ def _figures(edge, per_frame, wall) -> dict:
     s = edge.stats()
     ms = s["stage_ms_total"]
     nf = len(per_frame)
-    enc_s = sum(ms.get(k, 0.0) for k in ("sample", "bin", "allocate", "encode")) / 1e3
-    dec_s = sum(ms.get(k, 0.0) for k in ("fuse", "decode")) / 1e3
+    enc_s = sum(ms.get(k, 0.0) for k in ENCODE_STAGES) / 1e3
+    dec_s = sum(ms.get(k, 0.0) for k in DECODE_STAGES) / 1e3
     n_enc = sum(p[1] for p in per_frame)
     n_dec = sum(p[2] for p in per_frame)
     return {
