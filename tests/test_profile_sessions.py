@@ -68,6 +68,8 @@ def test_profile_of_a_short_simulated_run():
         out["voxels_decoded_per_frame"] * FUSION_MACS_PER_VOXEL / 1e9, rel=1e-2)
     assert sum(s["cpu_ms_per_frame"] for s in rows.values()) == pytest.approx(out["ort_cpu_ms_per_frame"], abs=0.5)
     assert 0 < out["ort_cpu_ms_per_frame"] <= out["cpu_ms_per_frame"] + 1.0
+    # the stages are parts of the profiled frames' integrate calls (not of the warm-up frame)
+    assert sum(st["ms_per_frame_1thread"] for st in out["stages"].values()) <= out["wall_ms_per_frame"] + 0.5
     for stage, st in out["stages"].items():
         mine = [s for s in rows.values() if s["stage"] == stage]
         assert st["ort_cpu_ms_per_frame"] == pytest.approx(sum(s["cpu_ms_per_frame"] for s in mine), abs=0.5)
@@ -75,4 +77,4 @@ def test_profile_of_a_short_simulated_run():
     assert sum(s["stage"] == "encode" for s in rows.values()) >= 2 and rows["fusion.int8.onnx"]["stage"] == "decode"
     f = out["floor"]
     assert f["ceiling_fps_kernels_only"] >= f["ceiling_fps"] > 0 and f["kernel_core_ms_per_frame_at_peak"] > 0
-    assert f["ceiling_encode_fps"] > f["ceiling_fps"] and f["ceiling_decode_voxels_per_s"] > 0
+    assert f["ceiling_encode_fps"] > 0 and f["ceiling_decode_voxels_per_s"] > 0

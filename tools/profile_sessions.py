@@ -13,9 +13,10 @@ outside onnxruntime as measured, spread over all cores with no loss, gives `ceil
 bound: no kernel beats its GEMM peak, no core idles); `ceiling_fps_kernels_only` leaves out the
 time outside onnxruntime. The same per bench stage (`nbx-edge bench`'s encode = sample + bin +
 allocate + encode, decode = fuse + decode; sessions encoder_* vs fusion/decoder*) gives
-`ceiling_encode_fps` and `ceiling_decode_voxels_per_s`. Prints JSON:
+`ceiling_encode_fps` and `ceiling_decode_voxels_per_s`; their time outside onnxruntime comes from
+Edge's stage clocks (wall time), so run these on an idle machine. Prints JSON:
 
-    .venv/bin/python tools/profile_sessions.py --data ../shared/data/redwood_apartment_13k --frames 20
+    .venv/bin/python tools/profile_sessions.py --data ../shared/data/redwood_apartment_13k --frames 30
 """
 
 from __future__ import annotations
@@ -154,6 +155,7 @@ def profile(data: str | None, frames: int) -> dict:
         edge.integrate(*fr[0][:2], intr)
         edge.flush()
         rec.clear()
+        stage0 = dict(edge.stats()["stage_ms_total"])
         encoded = decoded = 0
         cpu0, t0 = time.process_time(), time.perf_counter()
         for depth, T, stamp in fr[1:]:
@@ -169,7 +171,7 @@ def profile(data: str | None, frames: int) -> dict:
         s["calls"] += calls
         s["macs"] += calls * count_macs(path, dict(shapes))
     peak = {p: peak_gmac_per_s(p) for p in ("int8", "fp32")}
-    stage_ms = {k: v / n for k, v in edge.stats()["stage_ms_total"].items()}
+    stage_ms = {k: (v - stage0.get(k, 0.0)) / n for k, v in edge.stats()["stage_ms_total"].items()}
     rows, ort_s = {}, 0.0
     gmac = {st: collections.Counter() for st in ("encode", "decode")}
     stage_ort_s = collections.Counter()
