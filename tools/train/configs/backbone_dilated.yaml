@@ -55,7 +55,8 @@ train:
   batch_size: 8
   lr: 5.0e-4
   warmup_steps: 100
-  lr_milestones: [[2100, 1.5e-4], [7600, 7.5e-5]]   # [global step, lr]: as backbone.yaml, then halved (session 4)
+  lr_milestones: [[2100, 1.5e-4], [7600, 7.5e-5], [12000, 3.75e-5], [13000, 1.5e-5]]   # [global step, lr]: as backbone.yaml,
+                        # then halved (session 4), then annealed on the 160-shard set (session 9)
   grad_clip: 1.0
   max_steps: null
   log_every: 10
