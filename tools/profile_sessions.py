@@ -109,7 +109,6 @@ class SessionRecorder:
 def peak_gmac_per_s(precision: str, m: int = 4096, k: int = 1024, n: int = 256, repeats: int = 7) -> float:
     """Best GMAC/s (thread CPU time) of one [m,k] x [k,n] GEMM in onnxruntime, 1 thread: fp32 MatMul or
     u8s8 MatMulInteger."""
-    import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
