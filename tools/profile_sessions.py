@@ -164,11 +164,14 @@ def profile(data: str | None, frames: int) -> dict:
     finally:
         rec.close()
     n = len(fr) - 1
+    import onnx
+
     sessions = collections.defaultdict(lambda: {"calls": 0, "macs": 0})
+    graphs = {path: onnx.load(path) for path in {path for path, _ in rec.calls}}  # each file read once
     for (path, shapes), calls in rec.calls.items():
         s = sessions[path]
         s["calls"] += calls
-        s["macs"] += calls * count_macs(path, dict(shapes))
+        s["macs"] += calls * count_macs(graphs[path], dict(shapes))
     peak = {p: peak_gmac_per_s(p) for p in ("int8", "fp32")}
     stage_ms = {k: (v - stage0.get(k, 0.0)) / n for k, v in edge.stats()["stage_ms_total"].items()}
     rows, ort_s = {}, 0.0
