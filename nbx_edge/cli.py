@@ -167,6 +167,7 @@ def eval_cmd(
     data: str = typer.Option(None, "--data", help="Redwood-style folder (aligned with the Redwood matrix A)"),
     sim: int = typer.Option(None, "--sim", help="seed of a simulated apartment + flight (exact ground truth)"),
     frames: int = typer.Option(None, "--frames", help="first N frames (default: all for --data, 300 for --sim)"),
+    start: int = typer.Option(0, "--start", help="--data: first frame index (evaluate a later segment)"),
     noise: str = typer.Option(None, "--noise", help="sigma_T values in m, comma-separated (default 0,0.025,0.05,0.075)"),
     methods: str = typer.Option("nbx,tsdf2,tsdf4", "--methods", help="comma-separated: nbx, nbx05, tsdf2, tsdf4"),
     models: str = typer.Option(None, "--models", help="exported model folder for nbx (default: bundled)"),
@@ -178,6 +179,9 @@ def eval_cmd(
                                            "volume holds more than this fraction of the frame's input points "
                                            "(default: the configuration's, 0.05; the paper's Table 1 used 0.01 with "
                                            "--input-fraction 0.1)"),
+    unobserved_weight: float = typer.Option(None, "--unobserved-weight", help="nbx: weight of a frame's latent in "
+                                            "the 0.2 m cells where it had no point (default: the configuration's, "
+                                            "0.3; 1.0 is the paper's plain mean)"),
     queries: int = typer.Option(None, "--queries", help="nbx occupancy nodes per voxel axis (default 25; 13 at 0.5 m)"),
     decode_every_frame: bool = typer.Option(False, "--decode-every-frame", help="nbx decodes every frame (onboard)"),
     measured_nodes: bool = typer.Option(True, "--measured-nodes/--no-measured-nodes",
@@ -198,7 +202,7 @@ def eval_cmd(
     try:
         noise_m = _floats("--noise", noise) if noise else (QUICK_NOISE if quick else PAPER_NOISE)
         config = EvalConfig(
-            out_dir=out, data_dir=data, sim_seed=sim, n_frames=frames if frames is not None else (QUICK_FRAMES if quick else None),
+            out_dir=out, data_dir=data, sim_seed=sim, start_frame=start, n_frames=frames if frames is not None else (QUICK_FRAMES if quick else None),
             noise_m=noise_m, yaw_noise_deg=yaw_noise, noise_all_axes=noise_all_axes, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
             noise_seed=seed, n_samples=samples, n_segments=segments, reference_voxel_m=reference_voxel,
             progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
@@ -206,7 +210,9 @@ def eval_cmd(
                                                 "queries_per_axis": queries,
                                                 "edge_overrides": {"measured_nodes_occupied": measured_nodes,
                                                                    **({} if update_threshold is None else
-                                                                      {"voxel_update_threshold": update_threshold})}},
+                                                                      {"voxel_update_threshold": update_threshold}),
+                                                                   **({} if unobserved_weight is None else
+                                                                      {"latent_unobserved_weight": unobserved_weight})}},
             tau_occ=_floats("--tau-occ", tau_occ) if tau_occ else ())
         run_eval(config)
     except (ValueError, OSError, ImportError, RuntimeError) as e:  # RuntimeError: nets.ModelError

@@ -58,6 +58,9 @@ class EdgeConfig:
     sampling_seed: int = 0  # seed of the sampling generator (one stream per Edge)
     voxel_update_threshold: float = 0.05  # a voxel is encoded if its input volume holds > this
     #                                      fraction of the frame's sampled points
+    latent_unobserved_weight: float = 0.3  # weight of a frame's latent in a 0.2 m latent cell where that
+    #                                        frame had no sampled point (the voxel's running mean is weighted
+    #                                        per cell; 1.0: the paper's plain mean over the N_v updates)
     carve_free_space: bool = True  # allocate voxels crossed by sensor rays as observed free space
     decode_max_voxels_per_frame: int = 0  # 0: decode every dirty voxel each frame; else a budget
     # Memory bound for long flights: evicted voxels are dropped and become unknown, never free.
@@ -113,6 +116,7 @@ class EdgeConfig:
         if not isinstance(self.sampling_seed, int) or isinstance(self.sampling_seed, bool) or self.sampling_seed < 0:
             raise ConfigError(f"sampling_seed must be a non-negative integer, got {self.sampling_seed!r}")
         _check_range("voxel_update_threshold", self.voxel_update_threshold, 0.0, 1.0, high_open=True)
+        _check_range("latent_unobserved_weight", self.latent_unobserved_weight, 0.0, 1.0, low_open=True)
         if not isinstance(self.decode_max_voxels_per_frame, int) or self.decode_max_voxels_per_frame < 0:
             raise ConfigError("decode_max_voxels_per_frame must be a non-negative integer, "
                               f"got {self.decode_max_voxels_per_frame!r}")

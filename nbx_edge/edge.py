@@ -229,8 +229,12 @@ class Edge:
                 t0 = time.perf_counter()
                 _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m,
                                                   cfg.input_size_m)
-                latents = self.nets.encode(np.ascontiguousarray(pts[pidx]), cidx, ilo, ihi)
-                self.map.accumulate(dense, np.asarray(latents, np.float32))
+                crop_pts = np.ascontiguousarray(pts[pidx])
+                latents = self.nets.encode(crop_pts, cidx, ilo, ihi)
+                weights = (nm.latent_cell_weights(crop_pts, cidx, ilo, ihi, keys.shape[0],
+                                                  np.float32(cfg.latent_unobserved_weight))
+                           if cfg.latent_unobserved_weight < 1.0 else None)
+                self.map.accumulate(dense, np.asarray(latents, np.float32), weights)
                 self._tick("encode", t0)
         finally:
             hit_nodes, measure_s = measure.result() if measure is not None else (None, 0.0)
@@ -481,7 +485,8 @@ class Edge:
         s, d = m.n_slots, m.n_dense
         return {"slot_keys": m.slot_keys[:s].copy(), "qstate": m.qstate[:s].copy(), "hit": m.hit[:s].copy(),
                 "dense": m.dense[:s].copy(), "dense_keys": m.dense_keys[:d].copy(),
-                "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(), "dirty": m.dirty[:d].copy(),
+                "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(),
+                "weight_sum": m.weight_sum[:d].copy(), "dirty": m.dirty[:d].copy(),
                 "logits": m.logits[:d].copy(), "node_hit": m.node_hit[:d].copy(), "raw_ext": m.raw_ext[:d].copy(),
                 "has_raw": m.has_raw[:d].copy()}
 
@@ -504,6 +509,13 @@ class Edge:
         if node_hit.shape != a["logits"].shape or node_hit.dtype != np.bool_:
             raise MapFileError(f"map file array node_hit must be bool {list(a['logits'].shape)}, got "
                                f"{node_hit.dtype} {list(node_hit.shape)}")
+        # maps saved before cell weights were built with the plain mean: every weight 1, weight_sum = count
+        weight_sum = a.get("weight_sum", np.broadcast_to(a["count"].astype(np.float32)[:, None, None, None],
+                                                          (d, *m.weight_sum.shape[1:])))
+        if weight_sum.shape != (d, *m.weight_sum.shape[1:]) or weight_sum.dtype != np.float32 \
+                or not np.all(weight_sum[a["count"] > 0] > 0):
+            raise MapFileError(f"map file array weight_sum must be positive float32 {[d, *m.weight_sum.shape[1:]]} "
+                               f"where count > 0, got {weight_sum.dtype} {list(weight_sum.shape)}")
         if not (np.all(a["dense"] < d) and np.all(a["dense"] >= -1)):
             raise MapFileError("map file has dense indices out of range")
         with self._query_lock:
@@ -519,6 +531,7 @@ class Edge:
             m.dense_keys[:d] = a["dense_keys"]
             m.latent_sum[:d] = a["latent_sum"]
             m.count[:d] = a["count"]
+            m.weight_sum[:d] = weight_sum
             m.dirty[:d] = a["dirty"]
             m.logits[:d] = a["logits"]
             m.node_hit[:d] = node_hit

@@ -9,7 +9,8 @@ Storage (numpy arrays, usable from numba):
   latents: a float16 sum would halve the 110 KB/voxel but its mean is off by 6e-3 / 2e-2 / 1.6e-1
   after 3 / 30 / 300 observations, decoded logits by 1e-3 / 3e-3 / 3e-2; 300 is 10 s of
   hovering at 30 Hz, so float32), ``count``
-  int32 (N_v), ``dirty`` bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024,
+  int32 (N_v), ``weight_sum`` float32 [6,6,6] (per latent cell, the sum of the frames' weights:
+  latent_sum is the weighted sum, see latent_cell_weights; = count for the plain mean), ``dirty`` bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024,
   rounded up towards occupied: error < 1e-3, 2 bytes per node), ``node_hit`` bool [n,n,n] (the node
   is the nearest of a measured return), ``block_max`` int16 [nb,nb,nb] (max of each 5^3 node block,
   a measured node counting as +32767) and ``voxel_max`` int16.
@@ -36,6 +37,7 @@ from numba import njit
 from nbx_edge.geometry import pack_key
 
 LATENT_SHAPE = (128, 6, 6, 6)
+ENCODER_GRID = 24  # encoder cells per crop axis; a latent cell pools ENCODER_GRID // 6 of them per axis
 BLOCK = 5  # nodes per summary block edge
 LOGIT_SCALE = 1024  # decoded logits are stored as int16 multiples of 1/1024 (|logit| <= 32)
 
@@ -200,6 +202,35 @@ def _publish_states(qstate, hit, dense, hit_slots, observed_slots, encoded_slots
             qstate[s] = VOXEL_FREE
 
 
+@njit(cache=True)
+def latent_cell_weights(points, crop_index, crop_lo, crop_hi, n_crops, unobserved_weight):
+    """Per-frame weights [B,6,6,6] float32 ([z,y,x], latent memory order) of a frame's latents: 1 in
+    the latent cells (0.2 m of the 1.2 m input volume) that hold one of the crop's points, else
+    unobserved_weight. points [N,3] float32 (network frame), crop_index [N], crop_lo/hi [B,3]; the cell
+    of a point is its encoder cell (cell_pooling.point_cells: float32 arithmetic and flat index as the
+    reference, whose overflow cell marks nothing) pooled 4^3 -> 1.
+
+    Why: a voxel is updated by every frame with > 5% of its points in the input volume, also by
+    frames that saw none of a given corner of it; in a plain mean those frames' codes (which decode as
+    empty there) dilute the frames that saw the surface, and the surface decodes free (a hole)."""
+    side = LATENT_SHAPE[1]
+    pool = ENCODER_GRID // side
+    w = np.full((n_crops, side, side, side), np.float32(unobserved_weight), np.float32)
+    g = np.float32(ENCODER_GRID)
+    G = ENCODER_GRID
+    for i in range(points.shape[0]):
+        c = crop_index[i]
+        x = np.empty(3, np.int64)
+        for a in range(3):
+            lo = crop_lo[c, a]
+            x[a] = np.int64((points[i, a] - lo) / (crop_hi[c, a] - lo) * g)
+        flat = x[0] + G * (x[1] + G * x[2])
+        if flat >= G * G * G:
+            continue
+        w[c, flat // (G * G) // pool, flat // G % G // pool, flat % G // pool] = np.float32(1.0)
+    return w
+
+
 class NeuralMap:
     """Voxel hash map; see the module docstring for layout, tri-state and threading rules."""
 
@@ -220,6 +251,7 @@ class NeuralMap:
         self.dense_keys = np.empty(dense_capacity, np.int64)
         self.latent_sum = np.zeros((dense_capacity, *LATENT_SHAPE), np.float32)
         self.count = np.zeros(dense_capacity, np.int32)
+        self.weight_sum = np.zeros((dense_capacity, *LATENT_SHAPE[1:]), np.float32)
         self.dirty = np.zeros(dense_capacity, np.bool_)
         self.logits = np.zeros((dense_capacity, self.n, self.n, self.n), np.int16)
         self.node_hit = np.zeros((dense_capacity, self.n, self.n, self.n), np.bool_)
@@ -262,6 +294,7 @@ class NeuralMap:
             self.dense_keys[d] = self.slot_keys[s]
             self.latent_sum[d] = 0.0
             self.count[d] = 0
+            self.weight_sum[d] = 0.0
             self.dirty[d] = False
             self.voxel_max[d] = 32767
             self.node_hit[d] = False
@@ -282,6 +315,7 @@ class NeuralMap:
         self.dense_keys = _resized(self.dense_keys, cap)
         self.latent_sum = _resized(self.latent_sum, cap)
         self.count = _resized(self.count, cap)
+        self.weight_sum = _resized(self.weight_sum, cap)
         self.dirty = _resized(self.dirty, cap)
         self.logits = _resized(self.logits, cap)
         self.node_hit = _resized(self.node_hit, cap)
@@ -291,9 +325,15 @@ class NeuralMap:
         self.has_raw = _resized(self.has_raw, cap)
 
     # --- writer side ----------------------------------------------------------------------------
-    def accumulate(self, dense_idx: np.ndarray, latents: np.ndarray) -> None:
-        """latent_sum[d] += z, count[d] += 1, dirty[d] = True (writer only; no query reads these)."""
-        self.latent_sum[dense_idx] += latents
+    def accumulate(self, dense_idx: np.ndarray, latents: np.ndarray, weights: np.ndarray | None = None) -> None:
+        """latent_sum[d] += w z, weight_sum[d] += w, count[d] += 1, dirty[d] = True for latents [B,128,6,6,6]
+        and per-cell weights [B,6,6,6] (None: 1 everywhere, the plain sum). Writer only; no query reads these."""
+        if weights is None:
+            self.latent_sum[dense_idx] += latents
+            self.weight_sum[dense_idx] += np.float32(1.0)
+        else:
+            self.latent_sum[dense_idx] += latents * weights[:, None]
+            self.weight_sum[dense_idx] += weights
         self.count[dense_idx] += 1
         self.dirty[dense_idx] = True
 
@@ -303,8 +343,8 @@ class NeuralMap:
         return d[:limit] if limit > 0 else d
 
     def latent_mean(self, dense_idx: np.ndarray) -> np.ndarray:
-        """latent_sum / count [B,128,6,6,6] float32."""
-        return self.latent_sum[dense_idx] / self.count[dense_idx].astype(np.float32)[:, None, None, None, None]
+        """latent_sum / weight_sum [B,128,6,6,6] float32 (the plain latent_sum / count when every weight was 1)."""
+        return self.latent_sum[dense_idx] / self.weight_sum[dense_idx][:, None]
 
     # --- publication (caller holds the query lock) ----------------------------------------------
     def publish(self, hit_slots=None, observed_slots=None, dense_idx=None, logits_q=None,
@@ -346,7 +386,7 @@ class NeuralMap:
         for name in ("slot_keys", "qstate", "hit"):
             np.take(getattr(self, name), s, axis=0, out=getattr(out, name)[:k])
         out.dense[:k] = np.where(d_old >= 0, remap[np.maximum(d_old, 0)], -1)
-        for name in ("dense_keys", "latent_sum", "count", "dirty", "logits", "node_hit", "block_max", "voxel_max",
+        for name in ("dense_keys", "latent_sum", "count", "weight_sum", "dirty", "logits", "node_hit", "block_max", "voxel_max",
                      "raw_ext", "has_raw"):
             np.take(getattr(self, name), d, axis=0, out=getattr(out, name)[:kd])
         out.n_slots, out.n_dense = k, kd
@@ -363,8 +403,8 @@ class NeuralMap:
                 "voxels_dirty": int(np.count_nonzero(self.dirty[: self.n_dense]))}
 
     def bytes_per_encoded_voxel(self) -> int:
-        """Storage of one encoded voxel (latent sum, count, flags, decoded grid, summaries)."""
-        return int(self.latent_sum[0].nbytes + self.logits[0].nbytes + self.node_hit[0].nbytes
+        """Storage of one encoded voxel (latent sum, count, cell weights, flags, decoded grid, summaries)."""
+        return int(self.latent_sum[0].nbytes + self.weight_sum[0].nbytes + self.logits[0].nbytes + self.node_hit[0].nbytes
                    + self.block_max[0].nbytes + self.voxel_max[0].nbytes + 4 + 1 + 8)
 
     def nbytes(self) -> int:

@@ -224,6 +224,28 @@ def test_measured_nodes_are_occupied(nets, sim):
     assert not on.is_free_batch(segs).any() and off.is_free_batch(segs).any()
 
 
+def test_latent_cell_weights_in_the_map(nets, sim):
+    """latent_unobserved_weight 1.0 keeps the paper's plain mean bit for bit (weight_sum = count); below 1
+    every cell's weight sum lies between w N_v and N_v, the cells no frame had points in sit at w N_v, and
+    the latents are the weighted means of the same per-frame codes."""
+    _, intr, frames = sim
+    plain = _edge(nets, frames, intr, latent_unobserved_weight=1.0)
+    weighted = _edge(nets, frames, intr, latent_unobserved_weight=0.3)
+    n, p, w = plain.map.n_dense, plain.map, weighted.map
+    assert w.n_dense == n and np.array_equal(w.count[:n], p.count[:n]) and p.count[:n].max() > 1
+    cnt = p.count[:n, None, None, None].astype(np.float32)
+    assert np.array_equal(p.weight_sum[:n], np.broadcast_to(cnt, p.weight_sum[:n].shape))
+    assert np.array_equal(p.latent_mean(np.arange(n)), p.latent_sum[:n] / cnt[:, None])
+    ws = w.weight_sum[:n]
+    assert np.all(ws >= np.float32(0.3) * cnt - 1e-5) and np.all(ws <= cnt + 1e-5)
+    assert np.any(np.isclose(ws, 0.3 * cnt)) and np.any(ws == cnt)  # unseen cells, cells seen every time
+    assert np.any((ws > 0.3 * cnt + 1e-3) & (ws < cnt - 1e-3))  # seen by some of the updating frames only
+    seen = np.isclose(ws, cnt)  # cells every update saw: the same codes, the same mean
+    mp, mw = p.latent_mean(np.arange(n)), w.latent_mean(np.arange(n))
+    assert np.allclose(np.moveaxis(mw, 1, -1)[seen], np.moveaxis(mp, 1, -1)[seen], atol=1e-5)
+    assert not np.allclose(mw, mp, atol=1e-3)
+
+
 def test_empty_frame(nets, sim):
     _, intr, frames = sim
     e = Edge(EdgeConfig(map_frame="enu"), models=nets)
@@ -258,6 +280,15 @@ def test_save_load_round_trip_and_corrupt_file(edge, nets, sim, tmp_path):
     mapfile.save(tmp_path / "bad.nbxmap", meta, {**old, "node_hit": arrays["node_hit"][:, :3].copy()})
     with pytest.raises(MapFileError, match="node_hit"):
         Edge.load(tmp_path / "bad.nbxmap", models=nets)
+    assert np.array_equal(e2.map.weight_sum[:n], edge.map.weight_sum[:n])
+    # a map saved before cell weights (no weight_sum) was a plain mean: it loads with weight_sum = count
+    plain = {k: v for k, v in arrays.items() if k != "weight_sum"}
+    mapfile.save(tmp_path / "plain.nbxmap", meta, plain)
+    ws = Edge.load(tmp_path / "plain.nbxmap", models=nets).map.weight_sum[:n]
+    assert np.array_equal(ws, np.broadcast_to(edge.map.count[:n, None, None, None].astype(np.float32), ws.shape))
+    mapfile.save(tmp_path / "bad_w.nbxmap", meta, {**plain, "weight_sum": np.zeros_like(arrays["weight_sum"])})
+    with pytest.raises(MapFileError, match="weight_sum"):
+        Edge.load(tmp_path / "bad_w.nbxmap", models=nets)
     # a loaded map keeps integrating exactly like the original (same sampling stream)
     e1 = _edge(nets, frames, intr, n=1)
     e1.save(p)

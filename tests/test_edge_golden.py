@@ -13,7 +13,8 @@ from nbx_edge.neural_map import LOGIT_SCALE
 def golden_edge(golden, golden_models_dir):
     z = golden
     cfg = EdgeConfig(T_net_map=np.eye(4), lattice_origin_net_m=tuple(float(v) for v in z["scene_lb"]),
-                     model_precision="fp32")  # golden points are already in the (y-up) network frame
+                     model_precision="fp32",  # golden points are already in the (y-up) network frame
+                     latent_unobserved_weight=1.0)  # the reference fuses with the plain mean
     edge = Edge(cfg, models=golden_models_dir)
     encoded = []
     for K in range(3):

@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 CLI = "from nbx_edge.cli import app; app()"
@@ -55,6 +56,16 @@ def test_redwood_tsdf_and_reference_cache(tmp_path, redwood_dir):
     assert nbx_edge(*args).returncode == 0 and cached[0].stat().st_mtime_ns == mtime  # reused, not rebuilt
 
 
+def test_redwood_segment_from_a_start_frame(redwood_dir):
+    from nbx_edge.eval.sequences import redwood_sequence
+
+    whole, part = redwood_sequence(redwood_dir, 6), redwood_sequence(redwood_dir, 3, start=3)
+    assert part.frame_ids == whole.frame_ids[3:] and np.array_equal(part.T_world_cam, whole.T_world_cam[3:])
+    assert np.array_equal(part.depth_mm[0], whole.depth_mm[3])
+    with pytest.raises(ValueError, match="start frame 100000 is outside"):
+        redwood_sequence(redwood_dir, 3, start=100000)
+
+
 @pytest.mark.parametrize("args, message", [
     (("--sim", 0, "--data", "x"), "exactly one of --data"),
     (("--data", "/nonexistent/redwood"), "not a directory"),
@@ -62,6 +73,8 @@ def test_redwood_tsdf_and_reference_cache(tmp_path, redwood_dir):
     (("--sim", 0, "--noise", "0,-1"), "noise levels"),
     (("--sim", 0, "--methods", "nbx", "--tau-occ", "1.5"), "tau_occ"),
     (("--sim", 0, "--methods", "nbx", "--update-threshold", "1.5"), "voxel_update_threshold"),
+    (("--sim", 0, "--methods", "nbx", "--unobserved-weight", "0"), "latent_unobserved_weight"),
+    (("--sim", 0, "--start", 5), "--start applies to --data"),
     (("--sim", 0, "--methods", "nbx", "--tau-occ", "0.5,"), "--tau-occ takes comma-separated numbers"),
     (("--sim", 0, "--noise", "0,x"), "--noise takes comma-separated numbers"),
 ])
@@ -85,6 +98,10 @@ def test_tau_sweep_scores_one_map_at_each_threshold(tmp_path, random_models_dir)
     assert [(r["method"], r["tau_occ"]) for r in one] == [("tsdf4", None), ("nbx", 0.7)]
     keys = ("recall", "accuracy_m", "false_free_rate", "false_blocked_rate", "mesh_faces", "safety_by_radius")
     assert {k: one[1][k] for k in keys} == {k: rows[2][k] for k in keys}
+    assert "recall_loss" not in rows[0]  # the TSDF has no P_occ to break its misses down by
+    for r in rows[1:]:  # the same map, split at each row's threshold
+        assert sum(r["recall_loss"].values()) == pytest.approx(1.0 - r["recall"], abs=1e-9)
     table = (tmp_path / "sweep" / "table.md").read_text()
+    assert "## Where recall is lost" in table and "| nbx-edge (1 m), tau 0.7 | 0.000 |" in table
     for tau in (0.3, 0.7):  # one paired section per threshold, each against the TSDF
         assert f"## Left: TSDF (0.04 m). Right: nbx-edge (1 m), tau {tau}." in table

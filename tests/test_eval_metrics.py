@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nbx_edge.eval.metrics import floor_mask, sample_surface, surface_distance, surface_metrics
+from nbx_edge.eval.metrics import floor_mask, recall_loss, sample_surface, surface_distance, surface_metrics
 
 
 def plane(z=0.0, size=4.0, n=9):
@@ -88,3 +88,30 @@ def test_empty_prediction_and_bad_input():
     assert m["recall"] == 0.0 and m["accuracy_m"] is None
     with pytest.raises(ValueError, match="gt_is_floor"):
         surface_metrics(cube(), gp, cube(), gp, np.zeros(3, bool))
+
+
+def test_recall_loss_splits_the_misses_by_map_state():
+    # prediction covers x in [0, 2] of a 4 m plane; the GT samples beyond x = 2.05 are missed
+    V, F = plane(0.0)
+    half = (V, F[np.all(V[F][:, :, 0] <= 2.0, axis=1)])
+    pp, _ = sample_surface(*half, 20000, seed=1)
+    gp, _ = sample_surface(V, F, 20000, seed=2)
+    x = gp[:, 0]
+    prob = np.where(x < 3.0, 0.9, np.where(x < 3.5, 0.2, np.nan))  # occupied / hole / never decoded
+    prob[x < 1.0] = np.nan  # unknown where the surface is hit does not count as a miss
+    m = surface_metrics(half, pp, (V, F), gp, np.zeros(len(gp), bool), map_prob=prob, tau_occ=0.7)
+    loss = m["recall_loss"]
+    missed = x >= 2.05
+    assert loss == pytest.approx({"unknown": np.mean(missed & (x >= 3.5)), "decoded_free": np.mean((x >= 3.0) & (x < 3.5)),
+                                  "decoded_occupied": np.mean(missed & (x < 3.0))}, abs=1e-3)
+    assert sum(loss.values()) == pytest.approx(1.0 - m["recall"], abs=1e-12)
+    assert "recall_loss" not in surface_metrics(half, pp, (V, F), gp, np.zeros(len(gp), bool))
+    empty = surface_metrics((np.zeros((0, 3)), np.zeros((0, 3), int)), np.zeros((0, 3)), (V, F), gp,
+                            np.zeros(len(gp), bool), map_prob=prob, tau_occ=0.7)
+    assert sum(empty["recall_loss"].values()) == pytest.approx(1.0)
+    assert recall_loss(np.ones(3, bool), np.array([0.0, 0.69, 0.7]), 0.7) == pytest.approx(
+        {"unknown": 0.0, "decoded_free": 2 / 3, "decoded_occupied": 1 / 3})  # observed-empty voxels (P 0) are free
+    with pytest.raises(ValueError, match="map_prob must have shape"):
+        recall_loss(np.ones(3, bool), np.zeros(2), 0.7)
+    with pytest.raises(ValueError, match="go together"):
+        surface_metrics(half, pp, (V, F), gp, np.zeros(len(gp), bool), map_prob=prob)

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from nbx_edge import geometry as G
+from nbx_edge.cell_pooling import point_cells
 from nbx_edge.neural_map import (LOGIT_SCALE, VOXEL_DECODED, VOXEL_FREE, VOXEL_UNKNOWN, NeuralMap,
-                                 block_summary, hash_lookup, quantize_logits, quantized_threshold)
+                                 block_summary, hash_lookup, latent_cell_weights, quantize_logits,
+                                 quantized_threshold)
 
 
 def test_hash_map_grows_and_finds_every_key():
@@ -39,6 +41,53 @@ def test_dense_storage_accumulates_sum_and_count():
     # growing the dense arrays keeps the data
     more = m.allocate_dense(m.allocate(G.pack_keys(np.array([[3, 3, 3], [4, 4, 4]]))))
     assert list(more) == [2, 3] and np.allclose(m.latent_sum[0], z1[0] + z2[0])
+
+
+def test_latent_cell_weights_mark_the_cells_that_hold_points():
+    """numpy reference: a latent cell (4^3 encoder cells, [z,y,x]) weighs 1 if one of the crop's points
+    falls in it (the encoder's own cell of the point), else the unobserved weight."""
+    rng = np.random.default_rng(3)
+    lo = np.array([[0.0, 0.0, 0.0], [0.9, -0.1, 1.9]], np.float32)
+    hi = lo + np.float32(1.2)
+    ci = rng.integers(0, 2, 400)
+    pts = (lo[ci] + rng.uniform(0, 1.2, (400, 3)) * rng.uniform(0, 0.6, (400, 1))).astype(np.float32)
+    pts[:2] = hi[ci[:2]]  # on the upper corner: the encoder's overflow cell, which marks nothing
+    pts[2, 0] = hi[ci[2], 0]  # on the upper x face: the flat index wraps as the encoder's does
+    w = latent_cell_weights(pts, ci, lo, hi, 3, np.float32(0.3))
+    ref = np.full((3, 6, 6, 6), np.float32(0.3))
+    cell = point_cells(pts, ci, lo, hi)
+    ok = cell < 24 ** 3
+    x, y, z = cell % 24, cell // 24 % 24, cell // 576
+    ref[ci[ok], z[ok] // 4, y[ok] // 4, x[ok] // 4] = 1.0
+    assert w.dtype == np.float32 and np.array_equal(w, ref)
+    assert np.all(w[2] == np.float32(0.3)) and 0 < (w[:2] == 1).sum() < 2 * 216  # crop 2 holds no point
+
+
+def test_weighted_accumulation_is_a_per_cell_weighted_mean():
+    m = NeuralMap(5)
+    d = m.allocate_dense(m.allocate(G.pack_keys(np.array([[0, 0, 0], [1, 0, 0]]))))
+    rng = np.random.default_rng(4)
+    z1, z2 = (rng.normal(size=(2, 128, 6, 6, 6)).astype(np.float32) for _ in range(2))
+    w2 = np.full((2, 6, 6, 6), np.float32(0.25))
+    w2[:, 0] = 1.0  # frame 2 saw only the cells at z = 0
+    m.accumulate(d, z1)
+    m.accumulate(d, z2, w2)
+    assert list(m.count[:2]) == [2, 2] and np.array_equal(m.weight_sum[:2], 1 + w2)
+    assert np.allclose(m.latent_mean(d), (z1 + 0.25 * z2) / 1.25 * (w2[:, None] < 1)
+                       + (z1 + z2) / 2 * (w2[:, None] == 1), atol=1e-6)
+    plain = NeuralMap(5)
+    dp = plain.allocate_dense(plain.allocate(G.pack_keys(np.array([[0, 0, 0], [1, 0, 0]]))))
+    ones = NeuralMap(5)
+    do = ones.allocate_dense(ones.allocate(G.pack_keys(np.array([[0, 0, 0], [1, 0, 0]]))))
+    for z in (z1, z2, z1):
+        plain.accumulate(dp, z)
+        ones.accumulate(do, z, np.ones((2, 6, 6, 6), np.float32))
+    ref = plain.latent_sum[:2] / plain.count[:2].astype(np.float32)[:, None, None, None, None]
+    assert np.array_equal(plain.latent_mean(dp), ref)  # weights of 1: bit for bit the plain mean
+    assert np.array_equal(ones.latent_mean(do), ref)
+    kept = m.compacted(np.array([False, True]))
+    assert np.array_equal(kept.weight_sum[:1], m.weight_sum[1:2]) and np.array_equal(kept.latent_mean(np.array([0])),
+                                                                                     m.latent_mean(d[1:]))
 
 
 def test_tri_state_publication_rules():

@@ -30,6 +30,7 @@ class EvalConfig:
     data_dir: str | None = None          # Redwood-style folder, or
     sim_seed: int | None = None          # a simulated apartment + flight
     n_frames: int | None = None          # None: all (Redwood) / 300 (sim)
+    start_frame: int = 0                 # Redwood: first frame index used (a held-out segment)
     noise_m: tuple = PAPER_NOISE         # sigma_T values (m), horizontal translation
     yaw_noise_deg: float = 0.0           # extra yaw noise (paper supplementary), same for all sigma_T
     noise_all_axes: bool = False         # translation noise on x, y and z (paper supplementary)
@@ -46,6 +47,8 @@ class EvalConfig:
     def __post_init__(self):
         if (self.data_dir is None) == (self.sim_seed is None):
             raise ValueError("give exactly one of --data DIR or --sim SEED")
+        if self.start_frame and self.data_dir is None:
+            raise ValueError("--start applies to --data sequences only")
         if any(not 0.0 < t < 1.0 for t in self.tau_occ):
             raise ValueError(f"tau_occ values must lie in (0, 1), got {list(self.tau_occ)}")
         if any(s < 0 for s in self.noise_m) or not self.noise_m:
@@ -61,7 +64,7 @@ def load_sequence(config: EvalConfig):
     from nbx_edge.eval.sequences import redwood_sequence, sim_sequence
 
     if config.data_dir is not None:
-        return redwood_sequence(config.data_dir, config.n_frames)
+        return redwood_sequence(config.data_dir, config.n_frames, start=config.start_frame)
     return sim_sequence(config.sim_seed, config.n_frames or 300)
 
 
@@ -149,7 +152,10 @@ def _score(method, gt, segments: dict, clearance: dict, config: EvalConfig) -> d
 
     V, F = method.mesh()
     pred_points, _ = sample_surface(V, F, config.n_samples, seed=config.noise_seed + 1)
-    row = surface_metrics((V, F), pred_points, gt.mesh, gt.points, gt.is_floor)
+    edge = getattr(method, "edge", None)  # nbx maps: where recall's misses lie in the map
+    prob = None if edge is None else edge.occupancy(gt.points)[0]
+    row = surface_metrics((V, F), pred_points, gt.mesh, gt.points, gt.is_floor,
+                          map_prob=prob, tau_occ=None if edge is None else edge.tau_occ)
     safety, optimistic = (safety_rates({r: method.is_free_batch(s, r, unknown_is_free=u)
                                         for r, s in segments.items()}, clearance)
                           if method.is_free_batch(segments[next(iter(segments))][:1], 0.0) is not None

@@ -67,8 +67,31 @@ def floor_mask(points: np.ndarray, normals: np.ndarray, up_axis: int, floor_heig
     return near_floor & horizontal
 
 
+def recall_loss(missed: np.ndarray, map_prob: np.ndarray, tau_occ: float) -> dict:
+    """Where the GT samples that recall missed lie in the map, as shares of all GT samples.
+
+    missed [M] bool: GT sample farther than the recall threshold from the predicted surface.
+    map_prob [M]: the map's P_occ at each GT sample (NaN in never-decoded voxels, 0 in voxels
+    observed empty). The three shares sum to 1 - recall: ``unknown`` (the voxel was never decoded,
+    e.g. below the update threshold), ``decoded_free`` (P_occ < tau_occ at the sample: a hole in
+    the surface) and ``decoded_occupied`` (P_occ >= tau_occ there, but the P = tau_occ surface
+    lies farther out: an occupied region thicker than the threshold around the sample).
+    """
+    missed = np.asarray(missed, dtype=bool)
+    map_prob = np.asarray(map_prob, dtype=np.float64)
+    if map_prob.shape != missed.shape:
+        raise ValueError(f"map_prob must have shape {missed.shape}, got {map_prob.shape}")
+    unknown = np.isnan(map_prob)
+    occupied = ~unknown & (np.nan_to_num(map_prob, nan=0.0) >= tau_occ)
+    n = max(len(missed), 1)
+    return {"unknown": float((missed & unknown).sum() / n),
+            "decoded_free": float((missed & ~unknown & ~occupied).sum() / n),
+            "decoded_occupied": float((missed & occupied).sum() / n)}
+
+
 def surface_metrics(pred_mesh, pred_points: np.ndarray, gt_mesh, gt_points: np.ndarray,
-                    gt_is_floor: np.ndarray, recall_threshold_m: float = RECALL_THRESHOLD_M) -> dict:
+                    gt_is_floor: np.ndarray, recall_threshold_m: float = RECALL_THRESHOLD_M,
+                    map_prob: np.ndarray | None = None, tau_occ: float | None = None) -> dict:
     """Accuracy, completeness, recall and recall without floor.
 
     pred_mesh / gt_mesh: (vertices [V,3], faces [F,3]). pred_points [P,3]: samples of the
@@ -76,20 +99,28 @@ def surface_metrics(pred_mesh, pred_points: np.ndarray, gt_mesh, gt_points: np.n
     gt_is_floor [M] bool marking the floor. accuracy_m = mean distance from pred samples to the GT
     surface; completeness_m = mean distance from GT samples to the predicted surface; recall =
     fraction of GT samples within recall_threshold_m of the predicted surface. An empty prediction
-    gives accuracy/completeness None and recall 0.
+    gives accuracy/completeness None and recall 0. With map_prob [M] (the map's P_occ at the GT
+    samples) and tau_occ, ``recall_loss`` says where the misses lie (see recall_loss).
     """
     if len(gt_points) == 0 or len(gt_mesh[1]) == 0:
         raise ValueError("ground truth has no surface samples: nothing to evaluate against")
     gt_is_floor = np.asarray(gt_is_floor, dtype=bool)
     if gt_is_floor.shape != (len(gt_points),):
         raise ValueError(f"gt_is_floor must have shape ({len(gt_points)},), got {gt_is_floor.shape}")
+    if (map_prob is None) != (tau_occ is None):
+        raise ValueError("map_prob and tau_occ go together")
+    loss = {} if map_prob is None else {"recall_loss": None}
     if len(pred_points) == 0:
+        if map_prob is not None:
+            loss["recall_loss"] = recall_loss(np.ones(len(gt_points), bool), map_prob, tau_occ)
         return {"accuracy_m": None, "completeness_m": None, "recall": 0.0, "recall_no_floor": 0.0,
-                "n_pred_samples": 0, "n_gt_samples": int(len(gt_points))}
+                "n_pred_samples": 0, "n_gt_samples": int(len(gt_points)), **loss}
     acc = surface_distance(pred_points, *gt_mesh)
     comp = surface_distance(gt_points, *pred_mesh)
     hit = comp < recall_threshold_m
     keep = ~gt_is_floor
+    if map_prob is not None:
+        loss["recall_loss"] = recall_loss(~hit, map_prob, tau_occ)
     return {
         "accuracy_m": float(acc.mean()),
         "completeness_m": float(comp.mean()),
@@ -97,4 +128,5 @@ def surface_metrics(pred_mesh, pred_points: np.ndarray, gt_mesh, gt_points: np.n
         "recall_no_floor": float(hit[keep].mean()) if keep.any() else None,
         "n_pred_samples": int(len(pred_points)),
         "n_gt_samples": int(len(gt_points)),
+        **loss,
     }

@@ -90,6 +90,16 @@ def table_markdown(meta: dict, rows: list[dict]) -> str:
         cells = [f"{_fmt(by[k]['false_free_rate'])} / {_fmt(by[k]['false_blocked_rate'])}" if k in by else "n/a"
                  for k in radii]
         lines.append(f"| {r['label']} | {r['sigma_t']:.3f} | " + " | ".join(cells) + " |")
+    lost = [r for r in rows if r.get("recall_loss")]
+    if lost:
+        lines += ["", "## Where recall is lost (shares of all GT samples; they sum to 1 - recall)", "",
+                  "Unknown: the sample's voxel was never decoded. Decoded free: P_occ < tau_occ at the sample "
+                  "(a hole). Decoded occupied: P_occ >= tau_occ there, but the surface lies farther out.", "",
+                  "| method | sigma_T (m) | Recall | Unknown | Decoded free | Decoded occupied |", "|---" * 6 + "|"]
+        for r in lost:
+            x = r["recall_loss"]
+            lines.append(f"| {r['label']} | {r['sigma_t']:.3f} | {_fmt(r['recall'])} | {_fmt(x['unknown'])} | "
+                         f"{_fmt(x['decoded_free'])} | {_fmt(x['decoded_occupied'])} |")
     return "\n".join(lines) + "\n"
 
 

@@ -40,15 +40,19 @@ class EvalSequence:
         return len(self.frame_ids)
 
 
-def redwood_sequence(path, n_frames: int | None = None, align: np.ndarray = REDWOOD_ALIGN) -> EvalSequence:
-    """The first n_frames frames (all if None) of a Redwood-style folder, aligned by `align`."""
+def redwood_sequence(path, n_frames: int | None = None, align: np.ndarray = REDWOOD_ALIGN,
+                     start: int = 0) -> EvalSequence:
+    """n_frames frames (all if None) of a Redwood-style folder from frame index start, aligned by `align`."""
     from nbx_edge.dataset import RedwoodFolder
 
     folder = RedwoodFolder(path)
-    n = len(folder) if n_frames is None else min(int(n_frames), len(folder))
+    if not 0 <= int(start) < len(folder):
+        raise ValueError(f"start frame {start} is outside the folder's {len(folder)} frames")
+    left = len(folder) - int(start)
+    n = left if n_frames is None else min(int(n_frames), left)
     if n <= 0:
         raise ValueError(f"n_frames must be positive, got {n_frames}")
-    frames = [folder[i] for i in range(n)]
+    frames = [folder[i] for i in range(int(start), int(start) + n)]
     return EvalSequence(
         name=f"redwood:{folder.path.name}", frame_ids=[f.frame_id for f in frames],
         depth_mm=[f.depth_mm for f in frames],
