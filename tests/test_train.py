@@ -183,6 +183,44 @@ def test_fusion_identity_init_and_training(tiny):
     assert s2["step"] == 3
 
 
+def test_fusion_input_is_the_runtime_weighted_mean(tiny):
+    """sequence_latents with unobserved_weight < 1 gives the mean the runtime map keeps (NeuralMap.accumulate
+    with latent_cell_weights, per scan), and at 1.0 the plain mean."""
+    from nbx_edge.neural_map import NeuralMap, latent_cell_weights
+    from tools.train.data import MAX_SCANS
+
+    root, cfgs = tiny
+    data = get_data_config(cfgs["fusion"])
+    batch = CropSet(data.split_dir("fusion_train"), data.crops).batch(range(2), rng=None, device=torch.device("cpu"))
+    torch.manual_seed(0)
+    encoder = nets.Encoder().eval()
+    with torch.no_grad():
+        plain, _, count = tf.sequence_latents(encoder, batch)
+        weighted, _, _ = tf.sequence_latents(encoder, batch, 0.3)
+    pts, scan = batch["points"].numpy(), batch["scan_index"].numpy()
+    crop = scan // MAX_SCANS
+    m = NeuralMap(5, dense_capacity=2)
+    dense = m.allocate_dense(m.allocate(np.arange(2, dtype=np.int64)))
+    ones = NeuralMap(5, dense_capacity=2)
+    ones.allocate_dense(ones.allocate(np.arange(2, dtype=np.int64)))
+    for s_id in np.unique(scan):  # one scan of one crop at a time, as frames reach the runtime
+        sel = scan == s_id
+        b = int(crop[sel][0])
+        lo, hi = batch["crop_lo"][b:b + 1].numpy(), batch["crop_hi"][b:b + 1].numpy()
+        with torch.no_grad():
+            z = encoder(batch["points"][sel], torch.zeros(int(sel.sum()), dtype=torch.long),
+                        batch["crop_lo"][b:b + 1], batch["crop_hi"][b:b + 1]).float().numpy()
+        w = latent_cell_weights(np.ascontiguousarray(pts[sel]), np.zeros(int(sel.sum()), np.int64), lo, hi, 1,
+                                np.float32(0.3))
+        m.accumulate(dense[b:b + 1], z, w)
+        ones.accumulate(dense[b:b + 1], z)
+    assert np.array_equal(m.count[:2], count.numpy().astype(np.int32)) and count.min() >= 1
+    assert np.allclose(weighted.numpy(), m.latent_mean(dense), atol=1e-5)
+    assert np.allclose(plain.numpy(), ones.latent_mean(dense), atol=1e-5)
+    assert np.any(m.weight_sum[:2] != m.count[:2, None, None, None])  # some cells unseen by some scans
+    assert not np.allclose(weighted.numpy(), plain.numpy(), atol=1e-4)
+
+
 def test_error_breakdown_agrees_with_validation(tiny):
     from tools.train.error_breakdown import error_breakdown
 

@@ -42,8 +42,12 @@ def identity_fusion() -> nets.FusionNet:
     return f
 
 
-def sequence_latents(encoder: nets.Encoder, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(mean of per-scan latents [B,...], target latents of the accumulated scans [B,...], N_v [B])."""
+def sequence_latents(encoder: nets.Encoder, batch: dict, unobserved_weight: float = 1.0
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(mean of per-scan latents [B,...], target latents of the accumulated scans [B,...], N_v [B]).
+
+    unobserved_weight < 1: the runtime's evidence-weighted mean (EdgeConfig.latent_unobserved_weight,
+    the same nbx_edge.neural_map.latent_cell_weights per scan); 1.0: the plain mean."""
     B = batch["crop_lo"].shape[0]
     pairs, pair_index = torch.unique(batch["scan_index"], return_inverse=True)
     pair_crop = torch.div(pairs, MAX_SCANS, rounding_mode="floor")
@@ -55,8 +59,17 @@ def sequence_latents(encoder: nets.Encoder, batch: dict) -> tuple[torch.Tensor, 
     z = encoder(pts, idx, lo, hi).float()
     z_scan, z_acc = z[:P], z[P:]
     count = torch.bincount(pair_crop, minlength=B).float()
-    z_sum = torch.zeros_like(z_acc).index_add_(0, pair_crop, z_scan)
-    return z_sum / count.clamp(min=1)[:, None, None, None, None], z_acc, count
+    if unobserved_weight >= 1.0:
+        z_sum = torch.zeros_like(z_acc).index_add_(0, pair_crop, z_scan)
+        return z_sum / count.clamp(min=1)[:, None, None, None, None], z_acc, count
+    from nbx_edge.neural_map import latent_cell_weights
+
+    w = torch.from_numpy(latent_cell_weights(
+        batch["points"].detach().cpu().float().numpy(), pair_index.cpu().numpy(), lo[:P].cpu().float().numpy(),
+        hi[:P].cpu().float().numpy(), P, np.float32(unobserved_weight))).to(z_scan.device)
+    z_sum = torch.zeros_like(z_acc).index_add_(0, pair_crop, z_scan * w[:, None])
+    w_sum = torch.zeros((B, *w.shape[1:]), dtype=w.dtype, device=w.device).index_add_(0, pair_crop, w)
+    return z_sum / w_sum.clamp(min=1e-6)[:, None], z_acc, count
 
 
 def fusion_losses(fusion, decoder, z_mean, z_acc, batch, rt: common.Runtime) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -71,7 +84,7 @@ def fusion_losses(fusion, decoder, z_mean, z_acc, batch, rt: common.Runtime) -> 
 
 @torch.no_grad()
 def validate(fusion, encoder, decoder, valset: CropSet, rt: common.Runtime, tau_occ: float,
-             batch_size: int = 8, max_crops: int | None = None) -> dict:
+             batch_size: int = 8, max_crops: int | None = None, unobserved_weight: float = 1.0) -> dict:
     fusion.eval()
     n = len(valset) if max_crops is None else min(len(valset), max_crops)
     nu = valset.cfg.n_uniform
@@ -80,7 +93,7 @@ def validate(fusion, encoder, decoder, valset: CropSet, rt: common.Runtime, tau_
     for a in range(0, n, batch_size):
         batch = valset.batch(range(a, min(n, a + batch_size)), rng=None, device=rt.device)
         with rt.autocast():
-            z_mean, z_acc, _ = sequence_latents(encoder, batch)
+            z_mean, z_acc, _ = sequence_latents(encoder, batch, unobserved_weight)
         l_fea, l_rec, z_hat = fusion_losses(fusion, decoder, z_mean, z_acc, batch, rt)
         l_fea_m, l_rec_m, _ = fusion_losses(nn.Identity(), decoder, z_mean, z_acc, batch, rt)
         w = len(batch["crop_lo"])
@@ -177,7 +190,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         if not (rt.is_main and valset is not None and len(valset)):
             return None
         res = validate(fusion, encoder, decoder, valset, rt, tau_occ, int(tc.get("val_batch_size", 8)),
-                       tc.get("val_max_crops"))
+                       tc.get("val_max_crops"), float(tc.get("latent_unobserved_weight", 1.0)))
         if vlog is None:
             vlog = common.CsvLog(out / "val.csv", ["step", "crops_seen", "wall_s"] + list(res))
         vlog.write(step=state["step"], crops_seen=state["crops_seen"], wall_s=state["wall_s"], **res)
@@ -204,7 +217,7 @@ def train(cfg: dict, minutes: float | None = None, resume: bool = False, resume_
         batch = trainset.batch(ids, rng, rt.device)
         t0 = time.perf_counter()
         with torch.no_grad(), rt.autocast():
-            z_mean, z_acc, count = sequence_latents(encoder, batch)
+            z_mean, z_acc, count = sequence_latents(encoder, batch, float(tc.get("latent_unobserved_weight", 1.0)))
         ddp.train()
         optimizer.zero_grad(set_to_none=True)
         l_fea, l_rec, _ = fusion_losses(ddp, decoder, z_mean, z_acc, batch, rt)
