@@ -218,7 +218,8 @@ def run_bench(data=None, frames: int = 100, models=None, precision: str = "int8"
     nets = get_nets(cfg)
     edge, per_frame, wall = _integrate_run(cfg, nets, intr, fr)
     out = {"data": desc, "precision": precision, "config": {k: cfg.to_dict()[k] for k in (
-        "voxel_size_m", "input_size_m", "queries_per_axis", "sampling_ratio", "voxel_update_threshold", "depth_max_m")}}
+        "voxel_size_m", "input_size_m", "queries_per_axis", "sampling_ratio", "voxel_update_threshold",
+        "latent_unobserved_weight", "depth_max_m")}}
     out.update(_figures(edge, per_frame, wall))
     out.update(_query_figures(edge))
     s = edge.stats()

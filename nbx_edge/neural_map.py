@@ -220,11 +220,10 @@ def latent_cell_weights(points, crop_index, crop_lo, crop_hi, n_crops, unobserve
     G = ENCODER_GRID
     for i in range(points.shape[0]):
         c = crop_index[i]
-        x = np.empty(3, np.int64)
-        for a in range(3):
-            lo = crop_lo[c, a]
-            x[a] = np.int64((points[i, a] - lo) / (crop_hi[c, a] - lo) * g)
-        flat = x[0] + G * (x[1] + G * x[2])
+        x0 = np.int64((points[i, 0] - crop_lo[c, 0]) / (crop_hi[c, 0] - crop_lo[c, 0]) * g)
+        x1 = np.int64((points[i, 1] - crop_lo[c, 1]) / (crop_hi[c, 1] - crop_lo[c, 1]) * g)
+        x2 = np.int64((points[i, 2] - crop_lo[c, 2]) / (crop_hi[c, 2] - crop_lo[c, 2]) * g)
+        flat = x0 + G * (x1 + G * x2)
         if flat >= G * G * G:
             continue
         w[c, flat // (G * G) // pool, flat // G % G // pool, flat % G // pool] = np.float32(1.0)
