@@ -105,7 +105,9 @@ class Edge:
         geo.transform_points_f64(np.eye(4), buf)
         ijk = geo.unpack_keys(np.zeros(1, np.int64))
         geo.pack_keys(ijk)
-        geo.voxel_bounds(ijk, self._origin, cfg.voxel_size_m, cfg.input_size_m)
+        _, _, ilo, ihi = geo.voxel_bounds(ijk, self._origin, cfg.voxel_size_m, cfg.input_size_m)
+        nm.latent_cell_weights(pts, np.zeros(pts.shape[0], np.int64), ilo, ihi, ijk.shape[0],
+                               np.float32(cfg.latent_unobserved_weight))
         scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes)
         scratch.allocate(np.zeros(1, np.int64))                # its hash insert and lookup
         scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64), hit_nodes=np.zeros(1, np.int64))

@@ -109,7 +109,7 @@ def surface_metrics(pred_mesh, pred_points: np.ndarray, gt_mesh, gt_points: np.n
         raise ValueError(f"gt_is_floor must have shape ({len(gt_points)},), got {gt_is_floor.shape}")
     if (map_prob is None) != (tau_occ is None):
         raise ValueError("map_prob and tau_occ go together")
-    loss = {} if map_prob is None else {"recall_loss": None}
+    loss = {}
     if len(pred_points) == 0:
         if map_prob is not None:
             loss["recall_loss"] = recall_loss(np.ones(len(gt_points), bool), map_prob, tau_occ)
