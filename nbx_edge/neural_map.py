@@ -10,9 +10,10 @@ Storage (numpy arrays, usable from numba):
   after 3 / 30 / 300 observations, decoded logits by 1e-3 / 3e-3 / 3e-2; 300 is 10 s of
   hovering at 30 Hz, so float32), ``count``
   int32 (N_v), ``weight_sum`` float32 [6,6,6] (per latent cell, the sum of the frames' weights:
-  latent_sum is the weighted sum, see latent_cell_weights; = count for the plain mean), ``dirty`` bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024,
-  rounded up towards occupied: error < 1e-3, 2 bytes per node), ``node_hit`` bool [n,n,n] (the node
-  is the nearest of a measured return), ``block_max`` int16 [nb,nb,nb] (max of each 5^3 node block,
+  latent_sum is the weighted sum, see latent_cell_weights; = count for the plain mean), ``dirty``
+  bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024, rounded up towards
+  occupied: error < 1e-3, 2 bytes per node), ``node_hit`` bool [n,n,n] (the node is the nearest of a
+  measured return), ``block_max`` int16 [nb,nb,nb] (max of each 5^3 node block,
   a measured node counting as +32767) and ``voxel_max`` int16.
 
 Tri-state (architecture.md §5, paper Sec. 3.3): a key not in the table is unknown; a voxel
@@ -216,8 +217,8 @@ def latent_cell_weights(points, crop_index, crop_lo, crop_hi, n_crops, unobserve
     side = LATENT_SHAPE[1]
     pool = ENCODER_GRID // side
     w = np.full((n_crops, side, side, side), np.float32(unobserved_weight), np.float32)
-    g = np.float32(ENCODER_GRID)
     G = ENCODER_GRID
+    g = np.float32(G)
     for i in range(points.shape[0]):
         c = crop_index[i]
         x0 = np.int64((points[i, 0] - crop_lo[c, 0]) / (crop_hi[c, 0] - crop_lo[c, 0]) * g)
@@ -385,8 +386,8 @@ class NeuralMap:
         for name in ("slot_keys", "qstate", "hit"):
             np.take(getattr(self, name), s, axis=0, out=getattr(out, name)[:k])
         out.dense[:k] = np.where(d_old >= 0, remap[np.maximum(d_old, 0)], -1)
-        for name in ("dense_keys", "latent_sum", "count", "weight_sum", "dirty", "logits", "node_hit", "block_max", "voxel_max",
-                     "raw_ext", "has_raw"):
+        for name in ("dense_keys", "latent_sum", "count", "weight_sum", "dirty", "logits", "node_hit", "block_max",
+                     "voxel_max", "raw_ext", "has_raw"):
             np.take(getattr(self, name), d, axis=0, out=getattr(out, name)[:kd])
         out.n_slots, out.n_dense = k, kd
         out.table_keys, out.table_slots = _rehash(out.slot_keys, k, self.table_keys.shape[0])
@@ -403,8 +404,8 @@ class NeuralMap:
 
     def bytes_per_encoded_voxel(self) -> int:
         """Storage of one encoded voxel (latent sum, count, cell weights, flags, decoded grid, summaries)."""
-        return int(self.latent_sum[0].nbytes + self.weight_sum[0].nbytes + self.logits[0].nbytes + self.node_hit[0].nbytes
-                   + self.block_max[0].nbytes + self.voxel_max[0].nbytes + 4 + 1 + 8)
+        return int(self.latent_sum[0].nbytes + self.weight_sum[0].nbytes + self.logits[0].nbytes
+                   + self.node_hit[0].nbytes + self.block_max[0].nbytes + self.voxel_max[0].nbytes + 4 + 1 + 8)
 
     def nbytes(self) -> int:
         """Bytes in use (allocated slots and dense entries; table at its capacity)."""
