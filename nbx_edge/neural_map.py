@@ -35,10 +35,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from nbx_edge.cell_pooling import GRID as ENCODER_GRID  # encoder cells per crop axis
 from nbx_edge.geometry import pack_key
 
 LATENT_SHAPE = (128, 6, 6, 6)
-ENCODER_GRID = 24  # encoder cells per crop axis; a latent cell pools ENCODER_GRID // 6 of them per axis
 BLOCK = 5  # nodes per summary block edge
 LOGIT_SCALE = 1024  # decoded logits are stored as int16 multiples of 1/1024 (|logit| <= 32)
 
@@ -215,7 +215,7 @@ def latent_cell_weights(points, crop_index, crop_lo, crop_hi, n_crops, unobserve
     frames that saw none of a given corner of it; in a plain mean those frames' codes (which decode as
     empty there) dilute the frames that saw the surface, and the surface decodes free (a hole)."""
     side = LATENT_SHAPE[1]
-    pool = ENCODER_GRID // side
+    pool = ENCODER_GRID // side  # encoder cells per latent cell and axis
     w = np.full((n_crops, side, side, side), np.float32(unobserved_weight), np.float32)
     G = ENCODER_GRID
     g = np.float32(G)

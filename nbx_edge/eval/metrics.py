@@ -82,7 +82,7 @@ def recall_loss(missed: np.ndarray, map_prob: np.ndarray, tau_occ: float) -> dic
     if map_prob.shape != missed.shape:
         raise ValueError(f"map_prob must have shape {missed.shape}, got {map_prob.shape}")
     unknown = np.isnan(map_prob)
-    occupied = ~unknown & (np.nan_to_num(map_prob, nan=0.0) >= tau_occ)
+    occupied = map_prob >= tau_occ  # False where NaN (unknown)
     n = max(len(missed), 1)
     return {"unknown": float((missed & unknown).sum() / n),
             "decoded_free": float((missed & ~unknown & ~occupied).sum() / n),
