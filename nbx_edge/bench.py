@@ -219,13 +219,25 @@ def run_bench(data=None, frames: int = 100, models=None, precision: str = "int8"
     edge, per_frame, wall = _integrate_run(cfg, nets, intr, fr)
     out = {"data": desc, "precision": precision, "config": {k: cfg.to_dict()[k] for k in (
         "voxel_size_m", "input_size_m", "queries_per_axis", "sampling_ratio", "voxel_update_threshold",
-        "latent_unobserved_weight", "depth_max_m")}}
+        "latent_unobserved_weight", "depth_max_m", "measured_nodes_occupied", "evidence_hit_logodds",
+        "evidence_miss_margin_m", "accumulate_below_threshold")}}
     out.update(_figures(edge, per_frame, wall))
     out.update(_query_figures(edge))
     s = edge.stats()
     out["bytes_per_voxel"] = s["bytes_per_encoded_voxel"]
+    out["bytes_per_entry"] = edge.map.entry_bytes()  # slot / latent (dense) / node evidence entry
     out["map_bytes"] = s["map_bytes"]
-    out["voxels"] = {k: s[k] for k in ("voxels_allocated", "voxels_encoded", "voxels_free", "voxels_unknown")}
+    out["voxels"] = {k: s[k] for k in ("voxels_allocated", "voxels_encoded", "voxels_with_evidence", "voxels_free",
+                                       "voxels_unknown")}
+    if cfg.measured_nodes_occupied and baseline_frames > 0:
+        # the node evidence's cost per frame: the same first frames without it, in this run
+        cfg_off = EdgeConfig(**{**cfg.to_dict(), "measured_nodes_occupied": False})
+        _, pf_off, _ = _integrate_run(cfg_off, nets, intr, fr[:baseline_frames])
+        on = [p[0] for p in per_frame[:baseline_frames]]
+        out["evidence_cost_same_run"] = {
+            "frames": len(pf_off), "evidence_stage_ms_per_frame": out["stage_ms_per_frame"].get("evidence"),
+            "frame_ms_mean_with": 1e3 * float(np.mean(on)),
+            "frame_ms_mean_without": 1e3 * float(np.mean([p[0] for p in pf_off]))}
     if precision != "fp32" and baseline_frames > 0:
         cfg32 = EdgeConfig(model_precision="fp32", model_dir=cfg.model_dir, **cfg_kw)
         e32, pf32, w32 = _integrate_run(cfg32, get_nets(cfg32), intr, fr[:baseline_frames])

@@ -62,14 +62,21 @@ class EdgeConfig:
     #                                        frame had no sampled point (the voxel's running mean is weighted
     #                                        per cell; 1.0: the paper's plain mean over the N_v updates)
     carve_free_space: bool = True  # allocate voxels crossed by sensor rays as observed free space
+    accumulate_below_threshold: bool = True  # a never-encoded voxel's points from frames below the update
+    #                                          threshold are kept and encoded once they pass it together
     decode_max_voxels_per_frame: int = 0  # 0: decode every dirty voxel each frame; else a budget
     # Memory bound for long flights: evicted voxels are dropped and become unknown, never free.
     max_voxels: int = 0  # 0: no bound; else at most this many voxels after each frame (farthest go first)
     map_radius_m: float = 0.0  # 0: no bound; else voxels whose centre is farther from the sensor are dropped
     # Occupancy.
     tau_occ: float | None = None  # a query node is free if P_occ < tau_occ; None: the models' value
-    measured_nodes_occupied: bool = True  # a decoded node nearest to a measured return (any valid pixel)
-    #                                       is occupied in queries whatever the net decodes (not in the mesh)
+    measured_nodes_occupied: bool = True  # node evidence in queries (neural_map): a node holding a return is
+    #                                       occupied until later rays clear it, one no ray reached is unknown;
+    #                                       false: the decoded net alone (never the mesh, which is the net's)
+    evidence_hit_logodds: int = 2  # a return's log-odds, in misses: frames whose rays must cross a node hit
+    #                                once before it reads free again (clamped at 3x this)
+    evidence_miss_margin_m: float = 0.08  # the last this many metres before a ray's return see nodes but
+    #                                       clear none (depth noise, grazing rays)
     # Models.
     model_dir: str | None = None  # exported ONNX models; None: the bundled default
     model_precision: str = "int8"  # "int8" (static QDQ) | "fp32"
@@ -105,6 +112,11 @@ class EdgeConfig:
         _check_bool("boundary_interpolation", self.boundary_interpolation)
         _check_bool("carve_free_space", self.carve_free_space)
         _check_bool("measured_nodes_occupied", self.measured_nodes_occupied)
+        _check_bool("accumulate_below_threshold", self.accumulate_below_threshold)
+        if not isinstance(self.evidence_hit_logodds, int) or isinstance(self.evidence_hit_logodds, bool) \
+                or not 1 <= self.evidence_hit_logodds <= 40:
+            raise ConfigError(f"evidence_hit_logodds must be an integer in [1, 40], got {self.evidence_hit_logodds!r}")
+        _check_range("evidence_miss_margin_m", self.evidence_miss_margin_m, 0.0, 10.0)
         if self.boundary_interpolation and self.input_size_m <= self.voxel_size_m:
             raise ConfigError("boundary_interpolation needs input_size_m > voxel_size_m")
         _check_range("depth_min_m", self.depth_min_m, 0.0, 100.0)
@@ -172,7 +184,7 @@ class EdgeConfig:
         if unknown:
             raise ConfigError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}")
         for name in ("voxel_size_m", "input_size_m", "depth_min_m", "depth_max_m", "depth_units_per_m",
-                     "sampling_ratio", "voxel_update_threshold", "map_radius_m"):
+                     "sampling_ratio", "voxel_update_threshold", "map_radius_m", "evidence_miss_margin_m"):
             if name in d and isinstance(d[name], int) and not isinstance(d[name], bool):
                 d[name] = float(d[name])
         return cls(**d)

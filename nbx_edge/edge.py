@@ -12,8 +12,8 @@ numba kernels release the GIL); each frame's result is published under a short l
 never wait for a frame and always see the last complete state. ``set_tau_occ`` may be called from
 any thread (it swaps the threshold under the query lock). Within a frame, one helper thread runs the
 ray carving and most of the returns' voxel keys beside the binning, half of the depth projection,
-and the measured-node search beside the encoder (pure nogil kernels; the writer collects them before
-anything they read changes).
+and the node evidence (hits and misses) beside the encoder (pure nogil kernels; the writer collects them
+before anything they read changes).
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ from nbx_edge import neural_map as nm
 from nbx_edge import queries as qry
 from nbx_edge.config import EdgeConfig
 from nbx_edge.intrinsics import Intrinsics
-from nbx_edge.neural_map import (NeuralMap, block_summary, quantize_logits, quantized_threshold)
+from nbx_edge.neural_map import NeuralMap, quantize_logits, quantized_threshold
+from nbx_edge.pending import PendingPoints
 
 UNKNOWN = int(qry.UNKNOWN)
 FREE = int(qry.FREE)
@@ -44,7 +45,8 @@ OCCUPIED = int(qry.OCCUPIED)
 # on intra-op threads); up to 16 in one call gives each of 2 lanes up to 8
 DECODE_CHUNK = 16
 MAX_VOXELS_PER_RAY = 4096
-STAGES = ("sample", "bin", "allocate", "measure", "encode", "fuse", "decode", "blend_summary", "publish")
+MAX_NODES_PER_RAY = 4096
+STAGES = ("sample", "bin", "allocate", "evidence", "encode", "fuse", "decode", "blend_summary", "publish")
 
 
 def get_nets(config: EdgeConfig, models=None):
@@ -76,6 +78,7 @@ class Edge:
         self._write_lock = threading.RLock()
         self._helper = ThreadPoolExecutor(1, thread_name_prefix="nbx-front")   # see the module docstring
         self._returns_buf = np.empty((0, 3), np.float64)   # integrate's per-frame returns (writer only)
+        self._pending = PendingPoints()                     # under-threshold voxels' points (writer only)
         self._frames = 0
         self._points = 0
         self._voxels_encoded_total = 0
@@ -108,9 +111,17 @@ class Edge:
         _, _, ilo, ihi = geo.voxel_bounds(ijk, self._origin, cfg.voxel_size_m, cfg.input_size_m)
         nm.latent_cell_weights(pts, np.zeros(pts.shape[0], np.int64), ilo, ihi, ijk.shape[0],
                                np.float32(cfg.latent_unobserved_weight))
-        scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes)
-        scratch.allocate(np.zeros(1, np.int64))                # its hash insert and lookup
-        scratch.publish(np.zeros(0, np.int64), np.zeros(0, np.int64), hit_nodes=np.zeros(1, np.int64))
+        geo.points_in_volumes(pts, ilo, ihi)
+        scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes,
+                            evidence_capacity=1)
+        slot = scratch.allocate(geo.pack_keys(np.zeros((1, 3), np.int64)))  # its hash insert and lookup
+        scratch.allocate_evidence(slot)                        # voxel (0,0,0) holds pts: the update kernels run
+        for returns in (pts, pts.astype(np.float64)):  # integrate_points' and integrate's
+            flat, codes = nm.frame_evidence(returns, pts, np.zeros(3), self._origin, self._spacing, self._n,
+                                            scratch.table_keys, scratch.table_slots, scratch.ev, scratch.ev_scratch,
+                                            cfg.evidence_miss_margin_m, 8)
+        scratch.publish(scratch.stage(flat, codes, cfg.evidence_hit_logodds), np.zeros(0, np.int64),
+                        np.zeros(0, np.int64))
         if scratch.band_nodes >= 0:                            # boundary interpolation's blending
             boundary.neighbours_to_reblend(ijk, scratch.table_keys, scratch.table_slots, scratch.dense,
                                            scratch.has_raw)
@@ -119,10 +130,6 @@ class Edge:
         maps = scratch.query_arrays()
         seg = np.zeros((1, 2, 3))
         qry.is_free_batch(maps, seg, 0.1, False, self._origin, self._spacing, self._n, self._thr_q)
-        for returns in (pts, pts.astype(np.float64)):  # integrate_points' and integrate's
-            nm.measured_nodes(returns, self._origin, self._spacing, self._n, scratch.table_keys, scratch.table_slots,
-                              scratch.dense, scratch.node_hit)
-        nm.block_summary(scratch.logits[:1], scratch.node_hit[:1], scratch.nb)
         qry.is_free_map_segment(maps, self._T_net_map, seg[0], 0.1, False, self._origin, self._spacing, self._n,
                                 self._thr_q)
         qry.occupancy_batch(maps, seg[0], self._origin, self._spacing, self._n, self._thr_q)
@@ -186,9 +193,9 @@ class Edge:
             return self._integrate_net(pts_net, o_net, stamp)
 
     def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None) -> dict:
-        """Bin, allocate, encode, decode and publish network-frame points; returns [M,3]: every
-        measured point of the frame (default: pts), whose voxels are never called free and whose
-        nearest nodes become measured."""
+        """Bin, allocate, encode, decode and publish network-frame points pts [N,3] float32 (the
+        sample: the encoder's input and the rays of the misses); returns [M,3]: every measured point
+        of the frame (default: pts), whose voxels are never called free and whose nodes are hits."""
         cfg = self.config
         t0 = time.perf_counter()
         if pts.shape[0]:
@@ -205,51 +212,78 @@ class Edge:
         cut = returns.shape[0] * 7 // 10
         head = self._helper.submit(geo.voxel_keys_of_points, returns[:cut], self._origin, cfg.voxel_size_m)
         try:
-            keys, pidx, cidx, counts, _, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
-                                                            cfg.input_size_m, cfg.voxel_update_threshold)
+            keys, pidx, cidx, counts, cand_keys, _ = geo.bin_points(pts, self._origin, cfg.voxel_size_m,
+                                                                    cfg.input_size_m, cfg.voxel_update_threshold)
             tail_keys = geo.voxel_keys_of_points(returns[cut:], self._origin, cfg.voxel_size_m)
         finally:
             carve_keys = carve.result() if carve is not None else np.empty(0, np.int64)
             head_keys = head.result()
         hit_keys = np.union1d(head_keys, tail_keys)
+        p_keys, p_pts, p_cidx = self._pending_crops(pts, keys, cand_keys)
         self._tick("bin", t0)
         t0 = time.perf_counter()
         with self._query_lock:
-            enc_slots = self.map.allocate(keys)
+            enc_slots = self.map.allocate(np.concatenate([keys, p_keys]))
             hit_slots = self.map.allocate(hit_keys)
             carve_slots = self.map.allocate(carve_keys)
             dense = self.map.allocate_dense(enc_slots)
+            if cfg.measured_nodes_occupied:
+                self.map.allocate_evidence(np.concatenate([hit_slots, enc_slots]))
         self._tick("allocate", t0)
         m = self.map  # read without the query lock: only this (writer) thread mutates it
-        # the measured-node search reads the map's hash table, dense index and node_hit, which neither the
-        # encoder nor accumulate touch: it runs beside them and is collected before the decode
-        measure = (self._helper.submit(_timed, nm.measured_nodes, returns, self._origin, self._spacing, self._n,
-                                       m.table_keys, m.table_slots, m.dense, m.node_hit)
-                   if cfg.measured_nodes_occupied else None)
+        # the node evidence reads the map's hash table and evidence index and writes only its scratch,
+        # which neither the encoder nor accumulate touch: it runs beside them, collected before the decode
+        evidence = (self._helper.submit(_timed, nm.frame_evidence, returns, pts, sensor_net, self._origin,
+                                        self._spacing, self._n, m.table_keys, m.table_slots, m.ev, m.ev_scratch,
+                                        cfg.evidence_miss_margin_m, MAX_NODES_PER_RAY)
+                    if cfg.measured_nodes_occupied else None)
         try:
-            if keys.shape[0]:
-                t0 = time.perf_counter()
-                _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m,
-                                                  cfg.input_size_m)
-                crop_pts = np.ascontiguousarray(pts[pidx])
-                latents = self.nets.encode(crop_pts, cidx, ilo, ihi)
-                weights = (nm.latent_cell_weights(crop_pts, cidx, ilo, ihi, keys.shape[0],
-                                                  np.float32(cfg.latent_unobserved_weight))
-                           if cfg.latent_unobserved_weight < 1.0 else None)
-                self.map.accumulate(dense, np.asarray(latents, np.float32), weights)
+            t0 = time.perf_counter()
+            for crop_keys, crop_pts, crop_idx, d in ((keys, pts[pidx], cidx, dense[: keys.shape[0]]),
+                                                     (p_keys, p_pts, p_cidx, dense[keys.shape[0]:])):
+                if crop_keys.shape[0]:
+                    self._encode_into(crop_keys, np.ascontiguousarray(crop_pts), crop_idx, d)
+            if keys.shape[0] or p_keys.shape[0]:
                 self._tick("encode", t0)
         finally:
-            hit_nodes, measure_s = measure.result() if measure is not None else (None, 0.0)
-        self._add_time("measure", measure_s)
+            ev_update, evidence_s = evidence.result() if evidence is not None else (None, 0.0)
+        self._add_time("evidence", evidence_s)
         decoded = self._decode_dirty(cfg.decode_max_voxels_per_frame, hit_slots=hit_slots,
-                                     observed_slots=carve_slots, encoded_slots=enc_slots, hit_nodes=hit_nodes)
+                                     observed_slots=carve_slots, encoded_slots=enc_slots, ev_update=ev_update)
         self._evict(sensor_net)
         self._frames += 1
         self._points += int(pts.shape[0])
-        self._voxels_encoded_total += int(keys.shape[0])
+        self._voxels_encoded_total += int(keys.shape[0] + p_keys.shape[0])
         self._last_stamp = stamp
-        return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0]),
+        return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0] + p_keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
+
+    def _encode_into(self, keys, crop_pts, crop_index, dense) -> None:
+        """Encode the crops of voxels keys [B] (points crop_pts [M,3] float32, crop_index [M]) and add
+        their latents to dense entries [B]."""
+        cfg = self.config
+        _, _, ilo, ihi = geo.voxel_bounds(geo.unpack_keys(keys), self._origin, cfg.voxel_size_m, cfg.input_size_m)
+        latents = self.nets.encode(crop_pts, crop_index, ilo, ihi)
+        weights = (nm.latent_cell_weights(crop_pts, crop_index, ilo, ihi, keys.shape[0],
+                                          np.float32(cfg.latent_unobserved_weight))
+                   if cfg.latent_unobserved_weight < 1.0 else None)
+        self.map.accumulate(dense, np.asarray(latents, np.float32), weights)
+
+    def _pending_crops(self, pts, keys, cand_keys):
+        """Keep the points of never-encoded voxels below this frame's update threshold (PendingPoints);
+        returns the crops that now pass it: (keys [R], points [M,3], crop_index [M])."""
+        cfg = self.config
+        if not cfg.accumulate_below_threshold or not pts.shape[0]:
+            return np.empty(0, np.int64), np.empty((0, 3), np.float32), np.empty(0, np.int64)
+        self._pending.discard(keys)  # encoded from this frame's own points
+        below = np.setdiff1d(cand_keys, keys, assume_unique=True)
+        slots = self.map.slots_of(below)
+        below = below[(slots < 0) | (self.map.dense[np.maximum(slots, 0)] < 0)]
+        if below.shape[0]:
+            _, _, lo, hi = geo.voxel_bounds(geo.unpack_keys(below), self._origin, cfg.voxel_size_m, cfg.input_size_m)
+            pi, vi = geo.points_in_volumes(pts, lo, hi)
+            self._pending.add(below, pts[pi], vi, self._frames)
+        return self._pending.take_ready(cfg.voxel_update_threshold * pts.shape[0], self._frames)
 
     def _run_two(self, work) -> None:
         """work(i, 2) for i = 0 here and i = 1 on the helper thread (nogil kernels over row blocks)."""
@@ -280,6 +314,7 @@ class Edge:
             compact = m.compacted(keep)
             with self._query_lock:
                 self.map = compact
+            self._pending.discard(m.slot_keys[: m.n_slots][~keep])
             self._voxels_evicted_total += dropped
         return dropped
 
@@ -289,7 +324,7 @@ class Edge:
             return self._decode_dirty(0)
 
     def _decode_dirty(self, limit: int, hit_slots=None, observed_slots=None, encoded_slots=None,
-                      hit_nodes=None) -> int:
+                      ev_update=None) -> int:
         """Fusion + decoder on dirty voxels (into new buffers), then one publish under the lock."""
         cfg = self.config
         m = self.map
@@ -323,16 +358,12 @@ class Edge:
             t_over_2m = self._spacing / (cfg.query_size_m - cfg.voxel_size_m)
             grids = boundary.blend(geo.unpack_keys(m.dense_keys[grids_idx]), m.table_keys, m.table_slots, m.dense,
                                    m.has_raw, m.raw_ext, self._n, e, t_over_2m)
-        bm, vm = ((None, None) if grids is None or not len(grids_idx)
-                  else block_summary(grids, m.node_hit[grids_idx], m.nb))
+        flat, codes = ev_update if ev_update is not None else (None, None)
+        staged = m.stage(flat, codes, cfg.evidence_hit_logodds, grids_idx if grids is not None else None, grids)
         self._tick("blend_summary", t0)
         t0 = time.perf_counter()
         with self._query_lock:
-            if dirty.shape[0]:
-                m.publish(hit_slots, observed_slots, grids_idx, grids, bm, vm, decoded_idx=dirty,
-                          encoded_slots=encoded_slots, hit_nodes=hit_nodes)
-            else:
-                m.publish(hit_slots, observed_slots, encoded_slots=encoded_slots, hit_nodes=hit_nodes)
+            m.publish(staged, hit_slots, observed_slots, decoded_idx=dirty, encoded_slots=encoded_slots)
         self._tick("publish", t0)
         self._voxels_decoded_total += int(dirty.shape[0])
         return int(dirty.shape[0])
@@ -483,64 +514,30 @@ class Edge:
         return edge
 
     def _snapshot(self) -> dict:
-        m = self.map
-        s, d = m.n_slots, m.n_dense
-        return {"slot_keys": m.slot_keys[:s].copy(), "qstate": m.qstate[:s].copy(), "hit": m.hit[:s].copy(),
-                "dense": m.dense[:s].copy(), "dense_keys": m.dense_keys[:d].copy(),
-                "latent_sum": m.latent_sum[:d].copy(), "count": m.count[:d].copy(),
-                "weight_sum": m.weight_sum[:d].copy(), "dirty": m.dirty[:d].copy(),
-                "logits": m.logits[:d].copy(), "node_hit": m.node_hit[:d].copy(), "raw_ext": m.raw_ext[:d].copy(),
-                "has_raw": m.has_raw[:d].copy()}
+        return self.map.snapshot()
 
     def _restore(self, a: dict) -> None:
         from nbx_edge.mapfile import MapFileError
 
+        a = dict(a)
         m = self.map
-        missing = sorted({"slot_keys", "qstate", "hit", "dense", "dense_keys", "latent_sum", "count", "dirty",
-                          "logits", "raw_ext", "has_raw"} - set(a))
-        if missing:
-            raise MapFileError(f"map file lacks arrays {missing}")
-        s, d = a["slot_keys"].shape[0], a["dense_keys"].shape[0]
-        if any(a[k].shape[0] != s for k in ("qstate", "hit", "dense")) or any(
-                a[k].shape[0] != d for k in ("latent_sum", "count", "dirty", "logits", "raw_ext", "has_raw")):
-            raise MapFileError("map file arrays have inconsistent lengths")
-        if a["logits"].shape[1:] != m.logits.shape[1:] or a["latent_sum"].shape[1:] != m.latent_sum.shape[1:] \
-                or a["raw_ext"].shape[1:] != m.raw_ext.shape[1:]:
-            raise MapFileError("map file arrays do not match its config (grid or latent shape)")
-        node_hit = a.get("node_hit", np.zeros(a["logits"].shape, np.bool_))  # maps saved before measured nodes
-        if node_hit.shape != a["logits"].shape or node_hit.dtype != np.bool_:
-            raise MapFileError(f"map file array node_hit must be bool {list(a['logits'].shape)}, got "
-                               f"{node_hit.dtype} {list(node_hit.shape)}")
-        # maps saved before cell weights were built with the plain mean: every weight 1, weight_sum = count
-        weight_sum = a.get("weight_sum", np.broadcast_to(a["count"].astype(np.float32)[:, None, None, None],
-                                                          (d, *m.weight_sum.shape[1:])))
-        if weight_sum.shape != (d, *m.weight_sum.shape[1:]) or weight_sum.dtype != np.float32 \
-                or not np.all(weight_sum[a["count"] > 0] > 0):
-            raise MapFileError(f"map file array weight_sum must be positive float32 {[d, *m.weight_sum.shape[1:]]} "
-                               f"where count > 0, got {weight_sum.dtype} {list(weight_sum.shape)}")
-        if not (np.all(a["dense"] < d) and np.all(a["dense"] >= -1)):
-            raise MapFileError("map file has dense indices out of range")
-        with self._query_lock:
-            slots = m.allocate(a["slot_keys"])
-            if not np.array_equal(slots, np.arange(s)):
-                raise MapFileError("map file has duplicate voxel keys")
-            m.qstate[:s] = a["qstate"]
-            m.hit[:s] = a["hit"]
-            if d > m.dense_keys.shape[0]:
-                m._grow_dense(d)
-            m.dense[:s] = a["dense"]
-            m.n_dense = d
-            m.dense_keys[:d] = a["dense_keys"]
-            m.latent_sum[:d] = a["latent_sum"]
-            m.count[:d] = a["count"]
-            m.weight_sum[:d] = weight_sum
-            m.dirty[:d] = a["dirty"]
-            m.logits[:d] = a["logits"]
-            m.node_hit[:d] = node_hit
-            m.raw_ext[:d] = a["raw_ext"]
-            m.has_raw[:d] = a["has_raw"]
-            if d:
-                m.block_max[:d], m.voxel_max[:d] = block_summary(m.logits[:d], m.node_hit[:d], m.nb)
+        if "dense_keys" in a and "count" in a and "weight_sum" not in a:
+            # saved before cell weights: built with the plain mean, every weight 1, weight_sum = count
+            a["weight_sum"] = np.ascontiguousarray(np.broadcast_to(
+                a["count"].astype(np.float32)[:, None, None, None], (a["count"].shape[0], *m.weight_sum.shape[1:])))
+        if "evidence" not in a and "dense_keys" in a and "logits" in a:
+            try:
+                a.update(_evidence_of_measured_nodes(a, self.config.evidence_hit_logodds))
+            except ValueError as e:
+                raise MapFileError(f"map file: {e}") from None
+        if "weight_sum" in a and "count" in a and a["weight_sum"].shape[:1] == a["count"].shape \
+                and not np.all(a["weight_sum"][a["count"] > 0] > 0):
+            raise MapFileError("map file array weight_sum must be positive where count > 0")
+        try:
+            with self._query_lock:
+                m.restore(a)
+        except ValueError as e:
+            raise MapFileError(f"map file {e}") from None
 
     def export_mesh(self, path) -> dict:
         """Marching cubes at tau_occ over the decoded voxels -> binary PLY (map frame)."""
@@ -572,6 +569,26 @@ class Edge:
     def _add_time(self, stage: str, seconds: float) -> None:
         self._time_s[stage] += seconds
         self._time_n[stage] += 1
+
+
+def _evidence_of_measured_nodes(a: dict, hit_logodds: int) -> dict:
+    """ev, ev_keys, evidence arrays for a map saved before node evidence: every encoded voxel gets an
+    entry, its measured nodes (``node_hit``, if saved) a hit; the other nodes are seen where the voxel
+    was decoded (the net decided them) and unseen where not (the voxel was unknown)."""
+    logits, dense = a["logits"], a["dense"]
+    node_hit = a.get("node_hit", np.zeros(logits.shape, np.bool_))
+    if node_hit.shape != logits.shape or node_hit.dtype != np.bool_:
+        raise ValueError(f"array node_hit must be bool {list(logits.shape)}, got {node_hit.dtype} "
+                         f"{list(node_hit.shape)}")
+    decoded = np.zeros(logits.shape[0], np.bool_)
+    has = dense >= 0
+    if has.any() and (dense.max() >= logits.shape[0]):
+        raise ValueError("dense indices out of range")
+    decoded[dense[has]] = a["qstate"][has] == nm.VOXEL_DECODED
+    evidence = np.where(decoded[:, None, None, None], np.int8(0), nm.EV_UNSEEN).astype(np.int8)
+    evidence = np.broadcast_to(evidence, logits.shape).copy()
+    evidence[node_hit] = np.int8(hit_logodds)
+    return {"ev": dense.astype(np.int32), "ev_keys": a["dense_keys"].copy(), "evidence": evidence}
 
 
 def _decode_batches(idx: np.ndarray) -> list[np.ndarray]:

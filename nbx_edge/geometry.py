@@ -267,6 +267,29 @@ def bin_points(points, origin, voxel_size, input_size, threshold_fraction):
 
 
 @njit(cache=True, nogil=True)
+def points_in_volumes(points, lo, hi):
+    """(point_index [M], volume_index [M]) of the points [N,3] float32 inside input volumes [lo, hi]
+    ([K,3] float32, voxel_bounds), bounds inclusive on every axis (bin_points' test), by volume."""
+    n_in = 0
+    for k in range(lo.shape[0]):
+        for i in range(points.shape[0]):
+            if (lo[k, 0] <= points[i, 0] <= hi[k, 0] and lo[k, 1] <= points[i, 1] <= hi[k, 1]
+                    and lo[k, 2] <= points[i, 2] <= hi[k, 2]):
+                n_in += 1
+    pidx = np.empty(n_in, np.int64)
+    vidx = np.empty(n_in, np.int64)
+    m = 0
+    for k in range(lo.shape[0]):
+        for i in range(points.shape[0]):
+            if (lo[k, 0] <= points[i, 0] <= hi[k, 0] and lo[k, 1] <= points[i, 1] <= hi[k, 1]
+                    and lo[k, 2] <= points[i, 2] <= hi[k, 2]):
+                pidx[m] = i
+                vidx[m] = k
+                m += 1
+    return pidx, vidx
+
+
+@njit(cache=True, nogil=True)
 def voxel_keys_of_points(points, origin, voxel_size):
     """Unique keys [U] (ascending) of the voxel cubes [lo, lo + d_V) containing points [N,3].
 

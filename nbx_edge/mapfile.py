@@ -28,7 +28,7 @@ import numpy as np
 
 MAGIC = b"NBXEMAP\n"
 FORMAT_VERSION = 1
-ALLOWED_DTYPES = {"bool", "uint8", "int16", "int32", "int64", "float16", "float32", "float64"}
+ALLOWED_DTYPES = {"bool", "int8", "uint8", "int16", "int32", "int64", "float16", "float32", "float64"}
 _ALIGN = 64
 
 

@@ -1,33 +1,40 @@
-"""NeuralMap: the growing voxel map (hash of voxel key -> slot) with latents and decoded occupancy.
+"""NeuralMap: the growing voxel map (hash of voxel key -> slot) with latents, decoded occupancy and
+node evidence.
 
-Storage (numpy arrays, usable from numba):
+Storage (numpy arrays, usable from numba), described once in ``NeuralMap.layout`` (which drives
+init, growth, compaction and snapshots):
 - hash table ``table_keys`` / ``table_slots`` (open addressing, linear probing, load <= 1/2);
-- per slot (every allocated voxel): ``slot_keys`` int64, ``qstate`` uint8 (what queries see:
-  VOXEL_UNKNOWN, VOXEL_FREE, VOXEL_DECODED), ``hit`` bool (its cube held measured points),
-  ``dense`` int32 (index into the dense arrays, -1 if never encoded);
-- per dense entry (encoded voxels only): ``latent_sum`` float32 [128,6,6,6] (measured on the golden
-  latents: a float16 sum would halve the 110 KB/voxel but its mean is off by 6e-3 / 2e-2 / 1.6e-1
-  after 3 / 30 / 300 observations, decoded logits by 1e-3 / 3e-3 / 3e-2; 300 is 10 s of
-  hovering at 30 Hz, so float32), ``count``
-  int32 (N_v), ``weight_sum`` float32 [6,6,6] (per latent cell, the sum of the frames' weights:
-  latent_sum is the weighted sum, see latent_cell_weights; = count for the plain mean), ``dirty``
-  bool, decoded ``logits`` int16 [n,n,n] indexed [kx,ky,kz] (fixed point 1/1024, rounded up towards
-  occupied: error < 1e-3, 2 bytes per node), ``node_hit`` bool [n,n,n] (the node is the nearest of a
-  measured return), ``block_max`` int16 [nb,nb,nb] (max of each 5^3 node block,
-  a measured node counting as +32767) and ``voxel_max`` int16.
+- per slot (every allocated voxel): ``slot_keys`` int64, ``qstate`` uint8 (VOXEL_UNKNOWN,
+  VOXEL_FREE, VOXEL_DECODED), ``hit`` bool (its cube held returns), ``dense`` int32 (index into the
+  latent arrays, -1 if never encoded), ``ev`` int32 (index into the evidence arrays, -1 if none),
+  and the query culls ``block_max`` int16 [nb,nb,nb] / ``voxel_max`` int16 (max over each 5^3 node
+  block / the voxel of the node's cull value: its decoded logit, +32767 where the evidence makes it
+  not free, -32768 where only evidence speaks and says free);
+- per dense entry (encoded voxels): ``latent_sum`` float32 [128,6,6,6] (a float16 sum would halve the
+  110 KB but its mean is off by 6e-3 / 2e-2 / 1.6e-1 after 3 / 30 / 300 observations), ``count`` int32
+  (N_v), ``weight_sum`` float32 [6,6,6] (per latent cell, the sum of the frames' weights, see
+  latent_cell_weights; = count for the plain mean), ``dirty`` bool, decoded ``logits`` int16 [n,n,n]
+  indexed [kx,ky,kz] (fixed point 1/1024, rounded up towards occupied: error < 1e-3);
+- per evidence entry (every voxel that held a return or was encoded): ``evidence`` int8 [n,n,n],
+  the node's clamped log-odds from this sensor's rays (EV_UNSEEN: no ray reached it), and the
+  writer's per-frame scratch ``ev_scratch`` uint8 [n,n,n] (all zero between frames).
 
-Tri-state (architecture.md §5, paper Sec. 3.3): a key not in the table is unknown; a voxel
-allocated as observed (crossed by sensor rays, no return) with N_v = 0 is free; a voxel whose cube
-held measured returns (any valid pixel of a frame, not only the sample) but that was never encoded
-(below the 5% threshold), or that is encoded but not yet decoded for the first time, stays unknown
-(conservative: measured surface is never called free);
-a decoded voxel is free per node where P_occ < tau_occ and no measured return has that node as
-its nearest (``node_hit``, kept when EdgeConfig.measured_nodes_occupied), occupied elsewhere.
+Evidence (OctoMap-style, one update per node and frame, a hit winning over a miss): a node holding
+any return of the frame is a hit, L = max(L, 0) + hit_logodds (so a return always makes its node
+occupied); a node a sampled ray crosses is a miss, L - 1, except within the miss margin before the
+ray's return, where the node only becomes seen (L = 0 if it was unseen). L is clamped to
+[EV_MIN, 3 hit_logodds].
 
-Threading: one writer (Edge holds its integrate lock) mutates latents freely; everything queries
-read (table, qstate, dense, logits, node_hit, block_max, voxel_max) changes only inside ``publish``/
-``allocate``, which the caller runs under the query lock. New slots start as VOXEL_UNKNOWN, which
-queries cannot tell from an absent key, so allocation never exposes partial state.
+What queries read (queries.py), per node of voxel s:
+- s absent -> UNKNOWN; qstate FREE (crossed by rays, no return, never encoded) -> FREE;
+- with evidence: L unseen -> UNKNOWN; L > 0 -> OCCUPIED; else the decoded net decides where the
+  voxel is decoded (P_occ >= tau_occ -> OCCUPIED, else FREE) and evidence alone (FREE) where not;
+- without evidence (EdgeConfig.measured_nodes_occupied false): the net where decoded, else UNKNOWN.
+
+Threading: one writer (Edge holds its integrate lock) mutates latents and the scratch freely; what
+queries read changes only in ``allocate``/``allocate_evidence``/``publish``, which the caller runs
+under the query lock. New slots start VOXEL_UNKNOWN without evidence, which queries cannot tell from
+an absent key, and new evidence entries start unseen, so allocation never exposes partial state.
 """
 
 from __future__ import annotations
@@ -45,6 +52,12 @@ LOGIT_SCALE = 1024  # decoded logits are stored as int16 multiples of 1/1024 (|l
 VOXEL_UNKNOWN = np.uint8(0)
 VOXEL_FREE = np.uint8(1)
 VOXEL_DECODED = np.uint8(2)
+
+EV_UNSEEN = np.int8(-128)  # no ray reached the node
+EV_MIN = -4                # log-odds floor (units of one miss)
+CODE_SEEN, CODE_MISS, CODE_HIT = np.uint8(1), np.uint8(2), np.uint8(3)  # a node's update in one frame
+CULL_OCCUPIED = np.int16(32767)  # block_max value of a node the evidence keeps from being free
+CULL_FREE = np.int16(-32768)     # ... of a node only evidence speaks for, and says free
 
 EMPTY_KEY = np.int64(-1)
 
@@ -120,17 +133,26 @@ def quantized_threshold(logit_tau: float) -> int:
 
 
 @njit(cache=True, nogil=True)
-def block_summary(logits, node_hit, nb):
-    """Per-voxel block maxima [B,nb,nb,nb] and voxel maxima [B] (int16) of logits [B,n,n,n] int16,
-    a measured node (node_hit [B,n,n,n]) counting as +32767 (the queries' cull: no free answer there)."""
-    B, n = logits.shape[0], logits.shape[1]
-    bm = np.full((B, nb, nb, nb), np.int16(-32768))
-    vm = np.full(B, np.int16(-32768))
+def cull_summary(evidence, has_evidence, logits, has_logits, nb):
+    """Per-voxel cull maxima (block_max [B,nb,nb,nb], voxel_max [B], int16) of B voxels: evidence
+    [B,n,n,n] int8 (read where has_evidence [B]), decoded logits [B,n,n,n] int16 (where has_logits
+    [B]). A node's value is CULL_OCCUPIED where its evidence is unseen or positive, else its logit,
+    else (evidence alone, free) CULL_FREE; a voxel with neither gives CULL_OCCUPIED everywhere."""
+    B, n = evidence.shape[0], evidence.shape[1]
+    bm = np.full((B, nb, nb, nb), CULL_FREE)
+    vm = np.full(B, CULL_FREE)
     for b in range(B):
         for x in range(n):
             for y in range(n):
                 for z in range(n):
-                    v = np.int16(32767) if node_hit[b, x, y, z] else logits[b, x, y, z]
+                    if has_evidence[b] and (evidence[b, x, y, z] == EV_UNSEEN or evidence[b, x, y, z] > 0):
+                        v = CULL_OCCUPIED
+                    elif has_logits[b]:
+                        v = logits[b, x, y, z]
+                    elif has_evidence[b]:
+                        v = CULL_FREE
+                    else:
+                        v = CULL_OCCUPIED
                     bx, by, bz = x // BLOCK, y // BLOCK, z // BLOCK
                     if v > bm[b, bx, by, bz]:
                         bm[b, bx, by, bz] = v
@@ -139,24 +161,47 @@ def block_summary(logits, node_hit, nb):
     return bm, vm
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _mark(flat_scratch, out, m, f, code):
+    """Raise node f's code for this frame; append f to out[:m] on its first mark. Returns (out, m)."""
+    c = flat_scratch[f]
+    if c == 0:
+        if m == out.shape[0]:
+            bigger = np.empty(2 * m, np.int64)
+            bigger[:m] = out
+            out = bigger
+        out[m] = f
+        m += 1
+    if code > c:
+        flat_scratch[f] = code
+    return out, m
+
+
 @njit(cache=True, nogil=True)
-def measured_nodes(xyz, origin, spacing, n, table_keys, table_slots, dense, node_hit):
-    """Distinct flat node indices d n^3 + (kx n + ky) n + kz (ascending) of the nodes nearest to
-    network-frame points xyz [N,3] (measured returns), in voxels with latent storage (dense d >= 0),
-    not measured yet (node_hit [D,n,n,n]: the writer's view). A product with 1/t (not the queries'
-    division) may round a point within an ulp of a node midpoint to the other node: both are within
-    t sqrt(3)/2 of it, which is all is_free's guarantee needs."""
+def frame_evidence(returns, rays, sensor, origin, spacing, n, table_keys, table_slots, ev, scratch, margin_m,
+                   max_nodes_per_ray):
+    """One frame's node updates in voxels with evidence storage: (flat [K] int64, code [K] uint8),
+    flat = e n^3 + (kx n + ky) n + kz for evidence entry e, each node once, ascending.
+
+    Hits: the node nearest to each return, returns [N,3] (network frame, every valid pixel). Misses:
+    the nodes whose cells the segment sensor [3] -> rays[i] ([M,3], the sampled points) crosses
+    before its end node (3-D DDA over the node cells, at most max_nodes_per_ray), a miss where the
+    ray leaves the cell more than margin_m before its end, else seen. A node takes its highest code
+    of the frame (hit > miss > seen). scratch [E,n,n,n] uint8 must be zero; it is zero again on return.
+    A product with 1/t (not the queries' division) may round a return within an ulp of a node
+    midpoint to the other node: both are within t sqrt(3)/2 of it, which is all is_free needs."""
     inv = 1.0 / spacing
-    flat_hit = node_hit.reshape(-1)
-    out = np.empty(xyz.shape[0], np.int64)
+    n3 = n * n * n
+    flat_s = scratch.reshape(-1)
+    out = np.empty(max(1024, returns.shape[0] // 4), np.int64)
     m = 0
     last_key = np.int64(-1)
-    d = -1
+    e = -1
     p0 = p1 = p2 = np.int64(-(1 << 62))
-    for i in range(xyz.shape[0]):
-        g0 = np.int64(np.floor((np.float64(xyz[i, 0]) - origin[0]) * inv + 0.5))
-        g1 = np.int64(np.floor((np.float64(xyz[i, 1]) - origin[1]) * inv + 0.5))
-        g2 = np.int64(np.floor((np.float64(xyz[i, 2]) - origin[2]) * inv + 0.5))
+    for i in range(returns.shape[0]):
+        g0 = np.int64(np.floor((np.float64(returns[i, 0]) - origin[0]) * inv + 0.5))
+        g1 = np.int64(np.floor((np.float64(returns[i, 1]) - origin[1]) * inv + 0.5))
+        g2 = np.int64(np.floor((np.float64(returns[i, 2]) - origin[2]) * inv + 0.5))
         if g0 == p0 and g1 == p1 and g2 == p2:  # neighbouring pixels mostly share a node
             continue
         p0, p1, p2 = g0, g1, g2
@@ -164,29 +209,87 @@ def measured_nodes(xyz, origin, spacing, n, table_keys, table_slots, dense, node
         key = pack_key(v0, v1, v2)
         if key != last_key:  # ... and a voxel
             s = hash_lookup(table_keys, table_slots, key)
-            d = dense[s] if s >= 0 else -1
+            e = ev[s] if s >= 0 else -1
             last_key = key
-        if d < 0:
-            continue
-        f = ((np.int64(d) * n + (g0 - v0 * n)) * n + (g1 - v1 * n)) * n + (g2 - v2 * n)
-        if not flat_hit[f]:
-            out[m] = f
-            m += 1
-    return np.unique(out[:m])
+        if e >= 0:
+            out, m = _mark(flat_s, out, m, ((np.int64(e) * n + (g0 - v0 * n)) * n + (g1 - v1 * n)) * n
+                           + (g2 - v2 * n), CODE_HIT)
+    su = np.empty(3)
+    cur = np.empty(3, np.int64)
+    end = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    tmax = np.empty(3)
+    tdelta = np.empty(3)
+    for a in range(3):
+        su[a] = (sensor[a] - origin[a]) * inv + 0.5  # node cell g covers [g, g + 1) in these units
+    for i in range(rays.shape[0]):
+        length2 = 0.0
+        for a in range(3):
+            eu = (np.float64(rays[i, a]) - origin[a]) * inv + 0.5
+            d = eu - su[a]
+            length2 += d * d
+            cur[a] = np.int64(np.floor(su[a]))
+            end[a] = np.int64(np.floor(eu))
+            if d > 0:
+                step[a], tdelta[a], tmax[a] = 1, 1.0 / d, (cur[a] + 1 - su[a]) / d
+            elif d < 0:
+                step[a], tdelta[a], tmax[a] = -1, -1.0 / d, (su[a] - cur[a]) / (-d)
+            else:
+                step[a], tdelta[a], tmax[a] = 0, np.inf, np.inf
+        t_stop = 1.0 - margin_m * inv / max(np.sqrt(length2), 1e-12)  # ray parameter where the margin starts
+        for _ in range(max_nodes_per_ray):
+            if cur[0] == end[0] and cur[1] == end[1] and cur[2] == end[2]:
+                break
+            a = 0
+            if tmax[1] < tmax[a]:
+                a = 1
+            if tmax[2] < tmax[a]:
+                a = 2
+            v0, v1, v2 = cur[0] // n, cur[1] // n, cur[2] // n
+            key = pack_key(v0, v1, v2)
+            if key != last_key:
+                s = hash_lookup(table_keys, table_slots, key)
+                e = ev[s] if s >= 0 else -1
+                last_key = key
+            if e >= 0:
+                out, m = _mark(flat_s, out, m, ((np.int64(e) * n + (cur[0] - v0 * n)) * n + (cur[1] - v1 * n)) * n
+                               + (cur[2] - v2 * n), CODE_MISS if tmax[a] <= t_stop else CODE_SEEN)
+            if tmax[a] > 1.0:
+                break
+            cur[a] += step[a]
+            tmax[a] += tdelta[a]
+    flat = np.sort(out[:m])
+    codes = np.empty(m, np.uint8)
+    for k in range(m):
+        codes[k] = flat_s[flat[k]]
+        flat_s[flat[k]] = 0
+    return flat, codes
 
 
 @njit(cache=True, nogil=True)
-def _mark_nodes(node_hit, block_max, voxel_max, nodes, n):
-    """Set node_hit at flat nodes [M] and raise their block and voxel maxima to +32767."""
-    flat_hit = node_hit.reshape(-1)
-    n3 = n * n * n
-    for f in nodes:
-        flat_hit[f] = True
-        d = f // n3
-        r = f - d * n3
-        x, y, z = r // (n * n), (r // n) % n, r % n
-        block_max[d, x // BLOCK, y // BLOCK, z // BLOCK] = np.int16(32767)
-        voxel_max[d] = np.int16(32767)
+def updated_evidence(values, codes, hit_logodds):
+    """New log-odds [K] int8 of nodes holding values [K] int8 after one frame's codes [K] (see the
+    module docstring)."""
+    out = np.empty(values.shape[0], np.int8)
+    top = 3 * hit_logodds
+    for k in range(values.shape[0]):
+        L = np.int64(values[k])
+        c = codes[k]
+        if c == CODE_HIT:
+            L = min(max(L, 0) + hit_logodds, top)
+        elif c == CODE_MISS:
+            L = -1 if L == EV_UNSEEN else max(L - 1, EV_MIN)  # an unseen node starts at 0
+        elif L == EV_UNSEEN:
+            L = 0
+        out[k] = np.int8(L)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _scatter_int8(target, flat, values):
+    t = target.reshape(-1)
+    for k in range(flat.shape[0]):
+        t[flat[k]] = values[k]
 
 
 @njit(cache=True, nogil=True)
@@ -234,32 +337,42 @@ def latent_cell_weights(points, crop_index, crop_lo, crop_hi, n_crops, unobserve
 class NeuralMap:
     """Voxel hash map; see the module docstring for layout, tri-state and threading rules."""
 
+    KINDS = ("slot", "dense", "evidence")  # what indexes an array: a slot, a dense entry, an evidence entry
+    KEYS = {"slot": "slot_keys", "dense": "dense_keys", "evidence": "ev_keys"}  # each kind's voxel keys
+    DERIVED = ("block_max", "voxel_max", "ev_scratch")  # rebuilt, never saved
+
     def __init__(self, queries_per_axis: int = 25, capacity: int = 1024, dense_capacity: int = 64,
-                 band_nodes: int = -1):
+                 band_nodes: int = -1, evidence_capacity: int = 64):
         """band_nodes >= 0: keep each voxel's raw decoded grid extended by band_nodes (+1 above) for
         boundary interpolation (``raw_ext`` [D, n + 2 e + 1]^3 int16, writer side only)."""
         self.n = int(queries_per_axis)
         self.band_nodes = int(band_nodes)
         self.nb = -(-self.n // BLOCK)
-        self.n_slots = 0
-        self.n_dense = 0
-        self.slot_keys = np.empty(capacity, np.int64)
-        self.qstate = np.zeros(capacity, np.uint8)
-        self.hit = np.zeros(capacity, np.bool_)
-        self.dense = np.full(capacity, -1, np.int32)
+        self.n_slots = self.n_dense = self.n_ev = 0
+        caps = {"slot": capacity, "dense": dense_capacity, "evidence": evidence_capacity}
+        for name, (kind, dtype, shape, fill) in self.layout().items():
+            setattr(self, name, np.full((caps[kind], *shape), fill, dtype))
         self.table_keys, self.table_slots = _rehash(self.slot_keys, 0, _pow2(2 * capacity))
-        self.dense_keys = np.empty(dense_capacity, np.int64)
-        self.latent_sum = np.zeros((dense_capacity, *LATENT_SHAPE), np.float32)
-        self.count = np.zeros(dense_capacity, np.int32)
-        self.weight_sum = np.zeros((dense_capacity, *LATENT_SHAPE[1:]), np.float32)
-        self.dirty = np.zeros(dense_capacity, np.bool_)
-        self.logits = np.zeros((dense_capacity, self.n, self.n, self.n), np.int16)
-        self.node_hit = np.zeros((dense_capacity, self.n, self.n, self.n), np.bool_)
-        self.block_max = np.zeros((dense_capacity, self.nb, self.nb, self.nb), np.int16)
-        self.voxel_max = np.full(dense_capacity, 32767, np.int16)
-        m = self.n + 2 * self.band_nodes + 1 if self.band_nodes >= 0 else 0
-        self.raw_ext = np.zeros((dense_capacity, m, m, m), np.int16)
-        self.has_raw = np.zeros(dense_capacity, np.bool_)
+
+    def layout(self) -> dict:
+        """{array name: (kind, dtype, per-entry shape, fill of a new entry)}: every per-voxel array."""
+        n, nb = self.n, self.nb
+        m = n + 2 * self.band_nodes + 1 if self.band_nodes >= 0 else 0
+        return {
+            "slot_keys": ("slot", np.int64, (), 0), "qstate": ("slot", np.uint8, (), VOXEL_UNKNOWN),
+            "hit": ("slot", np.bool_, (), False), "dense": ("slot", np.int32, (), -1),
+            "ev": ("slot", np.int32, (), -1), "block_max": ("slot", np.int16, (nb, nb, nb), CULL_OCCUPIED),
+            "voxel_max": ("slot", np.int16, (), CULL_OCCUPIED),
+            "dense_keys": ("dense", np.int64, (), 0), "latent_sum": ("dense", np.float32, LATENT_SHAPE, 0),
+            "count": ("dense", np.int32, (), 0), "weight_sum": ("dense", np.float32, LATENT_SHAPE[1:], 0),
+            "dirty": ("dense", np.bool_, (), False), "logits": ("dense", np.int16, (n, n, n), 0),
+            "raw_ext": ("dense", np.int16, (m, m, m), 0), "has_raw": ("dense", np.bool_, (), False),
+            "ev_keys": ("evidence", np.int64, (), 0), "evidence": ("evidence", np.int8, (n, n, n), EV_UNSEEN),
+            "ev_scratch": ("evidence", np.uint8, (n, n, n), 0),
+        }
+
+    def _used(self, kind: str) -> int:
+        return {"slot": self.n_slots, "dense": self.n_dense, "evidence": self.n_ev}[kind]
 
     # --- lookup ---------------------------------------------------------------------------------
     def slots_of(self, keys: np.ndarray) -> np.ndarray:
@@ -268,7 +381,7 @@ class NeuralMap:
 
     def query_arrays(self) -> tuple:
         """The arrays queries read, as one tuple (take it under the query lock)."""
-        return (self.table_keys, self.table_slots, self.qstate, self.dense, self.logits, self.node_hit,
+        return (self.table_keys, self.table_slots, self.qstate, self.dense, self.ev, self.logits, self.evidence,
                 self.block_max, self.voxel_max)
 
     # --- allocation (caller holds the query lock) -----------------------------------------------
@@ -277,7 +390,7 @@ class NeuralMap:
         keys = np.ascontiguousarray(keys, np.int64)
         need = self.n_slots + keys.shape[0]
         if need > self.slot_keys.shape[0]:
-            self._grow_slots(need)
+            self._grow("slot", need)
         if 2 * need > self.table_keys.shape[0]:
             self.table_keys, self.table_slots = _rehash(self.slot_keys, self.n_slots, _pow2(4 * need))
         self.n_slots = _insert_new(self.table_keys, self.table_slots, self.slot_keys, keys, self.n_slots)
@@ -285,44 +398,37 @@ class NeuralMap:
 
     def allocate_dense(self, slots: np.ndarray) -> np.ndarray:
         """Ensure slots have latent storage; returns their dense indices."""
-        new = [s for s in slots if self.dense[s] < 0]
-        need = self.n_dense + len(new)
-        if need > self.dense_keys.shape[0]:
-            self._grow_dense(need)
-        for s in new:
-            d = self.n_dense
-            self.dense_keys[d] = self.slot_keys[s]
-            self.latent_sum[d] = 0.0
-            self.count[d] = 0
-            self.weight_sum[d] = 0.0
-            self.dirty[d] = False
-            self.voxel_max[d] = 32767
-            self.node_hit[d] = False
-            self.has_raw[d] = False
-            self.dense[s] = d
-            self.n_dense += 1
+        new = np.unique(np.asarray(slots, np.int64)[self.dense[slots] < 0])
+        self.dense[new] = self._new_entries("dense", self.slot_keys[new])
         return self.dense[slots].astype(np.int64)
 
-    def _grow_slots(self, need):
-        cap = max(need, 2 * self.slot_keys.shape[0])
-        self.slot_keys = _resized(self.slot_keys, cap)
-        self.qstate = _resized(self.qstate, cap)
-        self.hit = _resized(self.hit, cap)
-        self.dense = _resized(self.dense, cap, fill=-1)
+    def allocate_evidence(self, slots: np.ndarray) -> None:
+        """Ensure slots have evidence storage (new entries unseen)."""
+        new = np.unique(np.asarray(slots, np.int64)[self.ev[slots] < 0])
+        self.ev[new] = self._new_entries("evidence", self.slot_keys[new])
 
-    def _grow_dense(self, need):
-        cap = max(need, 2 * self.dense_keys.shape[0])
-        self.dense_keys = _resized(self.dense_keys, cap)
-        self.latent_sum = _resized(self.latent_sum, cap)
-        self.count = _resized(self.count, cap)
-        self.weight_sum = _resized(self.weight_sum, cap)
-        self.dirty = _resized(self.dirty, cap)
-        self.logits = _resized(self.logits, cap)
-        self.node_hit = _resized(self.node_hit, cap)
-        self.block_max = _resized(self.block_max, cap)
-        self.voxel_max = _resized(self.voxel_max, cap, fill=32767)
-        self.raw_ext = _resized(self.raw_ext, cap)
-        self.has_raw = _resized(self.has_raw, cap)
+    def _new_entries(self, kind: str, keys: np.ndarray) -> np.ndarray:
+        """Append len(keys) fresh entries of kind (dense or evidence) with these voxel keys; their indices."""
+        first = self._used(kind)
+        need = first + keys.shape[0]
+        if need > getattr(self, self.KEYS[kind]).shape[0]:
+            self._grow(kind, need)
+        idx = np.arange(first, need)
+        for name, (k, _, _, fill) in self.layout().items():
+            if k == kind:
+                getattr(self, name)[idx] = fill
+        getattr(self, self.KEYS[kind])[idx] = keys
+        if kind == "dense":
+            self.n_dense = need
+        else:
+            self.n_ev = need
+        return idx.astype(np.int32)
+
+    def _grow(self, kind: str, need: int) -> None:
+        for name, (k, _, _, fill) in self.layout().items():
+            if k == kind:
+                a = getattr(self, name)
+                setattr(self, name, _resized(a, max(need, 2 * a.shape[0]), fill))
 
     # --- writer side ----------------------------------------------------------------------------
     def accumulate(self, dense_idx: np.ndarray, latents: np.ndarray, weights: np.ndarray | None = None) -> None:
@@ -346,23 +452,50 @@ class NeuralMap:
         """latent_sum / weight_sum [B,128,6,6,6] float32 (the plain latent_sum / count when every weight was 1)."""
         return self.latent_sum[dense_idx] / self.weight_sum[dense_idx][:, None]
 
-    # --- publication (caller holds the query lock) ----------------------------------------------
-    def publish(self, hit_slots=None, observed_slots=None, dense_idx=None, logits_q=None,
-                block_max=None, voxel_max=None, decoded_idx=None, encoded_slots=None, hit_nodes=None) -> None:
-        """Make one frame's effect visible: hits, observed free voxels, new grids of dense_idx, new
-        measured nodes (flat indices, measured_nodes).
+    def stage(self, ev_flat=None, ev_codes=None, hit_logodds: int = 2, grids_idx=None, grids=None) -> dict:
+        """Writer side, outside the query lock: one frame's new evidence values (frame_evidence's
+        flat, codes), new decoded grids [G,n,n,n] of dense entries grids_idx [G], and the cull
+        summaries of every slot they change. Returns what ``publish`` writes."""
+        n3 = self.n ** 3
+        flat = np.empty(0, np.int64) if ev_flat is None else ev_flat
+        values = updated_evidence(self.evidence.reshape(-1)[flat], ev_codes, hit_logodds) if flat.size else \
+            np.empty(0, np.int8)
+        gidx = np.empty(0, np.int64) if grids_idx is None else np.asarray(grids_idx, np.int64)
+        e_touched = np.unique(flat // n3)
+        slots = np.union1d(self.slots_of(self.ev_keys[e_touched]), self.slots_of(self.dense_keys[gidx]))
+        e, d = self.ev[slots].astype(np.int64), self.dense[slots].astype(np.int64)
+        evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.full((len(slots), self.n, self.n, self.n),
+                                                                          EV_UNSEEN, np.int8)
+        if flat.size:  # the frame's new values, in the rows of their evidence entries
+            row = np.full(self.n_ev, -1, np.int64)
+            row[e[e >= 0]] = np.flatnonzero(e >= 0)
+            evid.reshape(len(slots), -1)[row[flat // n3], flat % n3] = values
+        lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros((len(slots), self.n, self.n, self.n),
+                                                                          np.int16)
+        has_logits = self.qstate[slots] == VOXEL_DECODED
+        if gidx.size:
+            where = np.searchsorted(slots, self.slots_of(self.dense_keys[gidx]))
+            lg[where] = grids
+            has_logits[where] = True
+        bm, vm = cull_summary(evid, e >= 0, lg, has_logits, self.nb)
+        return {"ev_flat": flat, "ev_values": values, "grids_idx": gidx, "grids": grids, "slots": slots,
+                "block_max": bm, "voxel_max": vm}
 
-        decoded_idx: the voxels whose decode this is (dirty cleared); default dense_idx.
-        """
-        if dense_idx is not None and len(dense_idx):
-            self.logits[dense_idx] = logits_q
-            self.block_max[dense_idx] = block_max
-            self.voxel_max[dense_idx] = voxel_max
-            self.dirty[dense_idx if decoded_idx is None else decoded_idx] = False
-            slots = self.slots_of(self.dense_keys[dense_idx])
-            self.qstate[slots] = VOXEL_DECODED
-        if hit_nodes is not None and len(hit_nodes):
-            _mark_nodes(self.node_hit, self.block_max, self.voxel_max, np.asarray(hit_nodes, np.int64), self.n)
+    # --- publication (caller holds the query lock) ----------------------------------------------
+    def publish(self, staged: dict | None = None, hit_slots=None, observed_slots=None, decoded_idx=None,
+                encoded_slots=None) -> None:
+        """Make one frame's effect visible: ``stage``'s evidence, grids and culls, hits, observed free
+        voxels; decoded_idx: the voxels whose decode this is (dirty cleared; default the staged grids')."""
+        if staged is not None:
+            if staged["ev_flat"].size:
+                _scatter_int8(self.evidence, staged["ev_flat"], staged["ev_values"])
+            g = staged["grids_idx"]
+            if g.size:
+                self.logits[g] = staged["grids"]
+                self.dirty[g if decoded_idx is None else decoded_idx] = False
+                self.qstate[self.slots_of(self.dense_keys[g])] = VOXEL_DECODED
+            self.block_max[staged["slots"]] = staged["block_max"]
+            self.voxel_max[staged["slots"]] = staged["voxel_max"]
         empty = np.empty(0, np.int64)
         _publish_states(self.qstate, self.hit, self.dense,
                         empty if hit_slots is None else np.asarray(hit_slots, np.int64),
@@ -375,42 +508,98 @@ class NeuralMap:
         Dropped voxels are absent from it (unknown). Reads this map only: build it on the writer
         side, then swap it in under the query lock."""
         s = np.flatnonzero(keep[: self.n_slots])
-        d_old = self.dense[s]
-        keep_d = np.zeros(self.n_dense, np.bool_)
-        keep_d[d_old[d_old >= 0]] = True
-        d = np.flatnonzero(keep_d)
-        remap = np.full(max(self.n_dense, 1), -1, np.int32)
-        remap[d] = np.arange(d.shape[0], dtype=np.int32)
-        out = NeuralMap(self.n, self.slot_keys.shape[0], self.dense_keys.shape[0], self.band_nodes)
-        k, kd = s.shape[0], d.shape[0]
-        for name in ("slot_keys", "qstate", "hit"):
-            np.take(getattr(self, name), s, axis=0, out=getattr(out, name)[:k])
-        out.dense[:k] = np.where(d_old >= 0, remap[np.maximum(d_old, 0)], -1)
-        for name in ("dense_keys", "latent_sum", "count", "weight_sum", "dirty", "logits", "node_hit", "block_max",
-                     "voxel_max", "raw_ext", "has_raw"):
-            np.take(getattr(self, name), d, axis=0, out=getattr(out, name)[:kd])
-        out.n_slots, out.n_dense = k, kd
-        out.table_keys, out.table_slots = _rehash(out.slot_keys, k, self.table_keys.shape[0])
+        out = NeuralMap(self.n, self.slot_keys.shape[0], self.dense_keys.shape[0], self.band_nodes,
+                        self.ev_keys.shape[0])
+        rows = {"slot": s}
+        for kind, index in (("dense", "dense"), ("evidence", "ev")):
+            old = getattr(self, index)[s]
+            kept = np.sort(old[old >= 0])
+            remap = np.full(max(self._used(kind), 1), -1, np.int32)
+            remap[kept] = np.arange(kept.shape[0], dtype=np.int32)
+            rows[kind] = kept
+            getattr(out, index)[: s.shape[0]] = np.where(old >= 0, remap[np.maximum(old, 0)], -1)
+        for name, (kind, _, _, _) in self.layout().items():
+            if name not in ("dense", "ev"):
+                r = rows[kind]
+                np.take(getattr(self, name), r, axis=0, out=getattr(out, name)[: r.shape[0]])
+        out.n_slots, out.n_dense, out.n_ev = s.shape[0], rows["dense"].shape[0], rows["evidence"].shape[0]
+        out.table_keys, out.table_slots = _rehash(out.slot_keys, out.n_slots, self.table_keys.shape[0])
         return out
+
+    # --- snapshots ------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """Copies of every saved array (derived ones left out), trimmed to the entries in use."""
+        return {name: getattr(self, name)[: self._used(kind)].copy()
+                for name, (kind, _, _, _) in self.layout().items() if name not in self.DERIVED}
+
+    def restore(self, arrays: dict) -> None:
+        """Load snapshot() arrays into this empty map (caller holds the query lock); ValueError names
+        what does not fit. Culls are rebuilt."""
+        lay = self.layout()
+        missing = sorted(set(lay) - set(self.DERIVED) - set(arrays))
+        if missing:
+            raise ValueError(f"lacks arrays {missing}")
+        used = {kind: arrays[self.KEYS[kind]].shape[0] for kind in self.KINDS}
+        for name, (kind, dtype, shape, _) in lay.items():
+            if name in self.DERIVED:
+                continue
+            a = arrays[name]
+            if a.shape != (used[kind], *shape) or a.dtype != dtype:
+                raise ValueError(f"array {name} must be {np.dtype(dtype).name} {[used[kind], *shape]}, got "
+                                 f"{a.dtype} {list(a.shape)}")
+        for index, kind in (("dense", "dense"), ("ev", "evidence")):
+            if not (np.all(arrays[index] < used[kind]) and np.all(arrays[index] >= -1)):
+                raise ValueError(f"{index} indices out of range")
+        slots = self.allocate(arrays["slot_keys"])
+        if not np.array_equal(slots, np.arange(used["slot"])):
+            raise ValueError("duplicate voxel keys")
+        for kind in ("dense", "evidence"):
+            if used[kind] > getattr(self, self.KEYS[kind]).shape[0]:
+                self._grow(kind, used[kind])
+        self.n_dense, self.n_ev = used["dense"], used["evidence"]
+        for name, (kind, _, _, _) in lay.items():
+            if name not in self.DERIVED:
+                getattr(self, name)[: used[kind]] = arrays[name]
+        self.ev_scratch[: self.n_ev] = 0
+        self.refresh_culls(np.arange(self.n_slots))
+
+    def refresh_culls(self, slots: np.ndarray) -> None:
+        """Recompute block_max / voxel_max of slots from the stored evidence and logits."""
+        if len(slots):
+            e, d = self.ev[slots].astype(np.int64), self.dense[slots].astype(np.int64)
+            evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.zeros((len(slots), self.n, self.n, self.n),
+                                                                               np.int8)
+            lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros((len(slots), self.n, self.n, self.n),
+                                                                              np.int16)
+            self.block_max[slots], self.voxel_max[slots] = cull_summary(evid, e >= 0, lg,
+                                                                        self.qstate[slots] == VOXEL_DECODED, self.nb)
 
     # --- introspection --------------------------------------------------------------------------
     def state_counts(self) -> dict:
         q = self.qstate[: self.n_slots]
         return {"voxels_allocated": int(self.n_slots), "voxels_encoded": int(self.n_dense),
+                "voxels_with_evidence": int(self.n_ev),
                 "voxels_free": int(np.count_nonzero(q == VOXEL_FREE)),
                 "voxels_decoded": int(np.count_nonzero(q == VOXEL_DECODED)),
                 "voxels_unknown": int(np.count_nonzero(q == VOXEL_UNKNOWN)),
                 "voxels_dirty": int(np.count_nonzero(self.dirty[: self.n_dense]))}
 
+    def entry_bytes(self) -> dict:
+        """Bytes of one entry of each kind (slot, dense, evidence), every array of the layout."""
+        out = dict.fromkeys(self.KINDS, 0)
+        for name, (kind, dtype, shape, _) in self.layout().items():
+            if name != "raw_ext" or self.band_nodes >= 0:
+                out[kind] += int(np.dtype(dtype).itemsize * np.prod(shape, dtype=np.int64))
+        return out
+
     def bytes_per_encoded_voxel(self) -> int:
-        """Storage of one encoded voxel (latent sum, count, cell weights, flags, decoded grid, summaries)."""
-        return int(self.latent_sum[0].nbytes + self.weight_sum[0].nbytes + self.logits[0].nbytes
-                   + self.node_hit[0].nbytes + self.block_max[0].nbytes + self.voxel_max[0].nbytes + 4 + 1 + 8)
+        """Storage of one encoded voxel: its slot, latent and evidence entries."""
+        return int(sum(self.entry_bytes().values()))
 
     def nbytes(self) -> int:
-        """Bytes in use (allocated slots and dense entries; table at its capacity)."""
-        per_slot = 8 + 1 + 1 + 4
-        return int(self.n_slots * per_slot + self.n_dense * self.bytes_per_encoded_voxel()
+        """Bytes in use (allocated entries; table at its capacity)."""
+        b = self.entry_bytes()
+        return int(self.n_slots * b["slot"] + self.n_dense * b["dense"] + self.n_ev * b["evidence"]
                    + self.table_keys.nbytes + self.table_slots.nbytes)
 
 

@@ -4,10 +4,9 @@ The decoded occupancy lives on a global node lattice: node g (int [3]) sits at o
 t = d_V / n; it belongs to voxel floor(g / n), local index g mod n (the reference's query grid
 q_lo + k t, k = 0..n-1). A point takes the state of its nearest node.
 
-- ``occupancy``: per point, (P_occ, state): UNKNOWN (voxel not allocated, or allocated but holding
-  unmodelled measurements) -> NaN; FREE voxel (observed, N_v = 0) -> 0.0; decoded voxel -> sigmoid
-  of the node logit, FREE if P_occ < tau_occ and the node holds no measured return, else OCCUPIED
-  (a measured node is OCCUPIED whatever the net decodes; its P_occ is still the net's).
+- ``occupancy``: per point, (P_occ, state): the state of its nearest node by the rules of
+  neural_map's module docstring (node evidence first, then the decoded net); P_occ is the net's
+  (sigmoid of the node logit), NaN where the voxel is not decoded, 0.0 in a FREE voxel.
 - ``is_free``: true iff every node within radius + t*sqrt(3)/2 of the segment is FREE (UNKNOWN
   nodes count as free only with unknown_is_free). Every point within `radius` of the segment has
   its nearest node in that set, so a true answer covers the whole swept capsule.
@@ -24,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from nbx_edge.geometry import pack_key
-from nbx_edge.neural_map import BLOCK, LOGIT_SCALE, VOXEL_DECODED, VOXEL_FREE, hash_lookup
+from nbx_edge.neural_map import BLOCK, EV_UNSEEN, LOGIT_SCALE, VOXEL_DECODED, VOXEL_FREE, hash_lookup
 
 UNKNOWN = np.uint8(0)
 FREE = np.uint8(1)
@@ -33,26 +32,42 @@ STATE_NAMES = {0: "unknown", 1: "free", 2: "occupied"}
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q):
-    table_keys, table_slots, qstate, dense, logits, node_hit, block_max, voxel_max = maps
-    if s < 0:
-        return UNKNOWN, np.nan
+def _local_state(maps, s, x, y, z, thr_q):
+    """(state, logit) of local node (x, y, z) of slot s >= 0; logit: the net's (NaN where the voxel is
+    not decoded, -inf in a free voxel). The rules are neural_map's module docstring."""
+    table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max = maps
     q = qstate[s]
     if q == VOXEL_FREE:
         return FREE, -np.inf
-    if q != VOXEL_DECODED:
-        return UNKNOWN, np.nan
-    d, x, y, z = dense[s], g0 - v0 * n, g1 - v1 * n, g2 - v2 * n
-    lq = logits[d, x, y, z]
-    lg = np.float64(lq) / LOGIT_SCALE
-    if lq < thr_q and not node_hit[d, x, y, z]:
+    decoded = q == VOXEL_DECODED
+    lq = logits[dense[s], x, y, z] if decoded else np.int16(0)
+    lg = np.float64(lq) / LOGIT_SCALE if decoded else np.nan
+    e = ev[s]
+    if e >= 0:
+        L = evidence[e, x, y, z]
+        if L == EV_UNSEEN:
+            return UNKNOWN, lg
+        if L > 0:
+            return OCCUPIED, lg
+        if not decoded:
+            return FREE, lg
+    elif not decoded:
+        return UNKNOWN, lg
+    if lq < thr_q:
         return FREE, lg
     return OCCUPIED, lg
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q):
+    if s < 0:
+        return UNKNOWN, np.nan
+    return _local_state(maps, s, g0 - v0 * n, g1 - v1 * n, g2 - v2 * n, thr_q)
+
+
 @njit(cache=True, nogil=True)
 def node_state(maps, g0, g1, g2, n, thr_q):
-    """(state, logit) of global node (g0, g1, g2); logit is NaN if unknown, -inf in a free voxel.
+    """(state, logit) of global node (g0, g1, g2); logit: the net's, NaN where not decoded, -inf in a free voxel.
 
     thr_q: the quantized threshold (neural_map.quantized_threshold of logit(tau_occ)).
     """
@@ -63,7 +78,8 @@ def node_state(maps, g0, g1, g2, n, thr_q):
 
 @njit(cache=True, nogil=True)
 def occupancy_batch(maps, points, origin, spacing, n, thr_q):
-    """points [N,3] (network frame) -> (probability [N] float32, state [N] uint8)."""
+    """points [N,3] (network frame) -> (the net's P_occ [N] float32: NaN where not decoded, 0 in free
+    voxels; state [N] uint8)."""
     N = points.shape[0]
     prob = np.empty(N, np.float32)
     state = np.empty(N, np.uint8)
@@ -80,7 +96,7 @@ def occupancy_batch(maps, points, origin, spacing, n, thr_q):
             last_key = key
         st, lg = _slot_state(maps, s, g0, g1, g2, v0, v1, v2, n, thr_q)
         state[i] = st
-        if st == UNKNOWN:
+        if np.isnan(lg):
             prob[i] = np.nan
         elif lg == -np.inf:
             prob[i] = 0.0
@@ -186,7 +202,7 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
         hi = max(a[k], b[k]) + R
         gmin[k] = np.int64(np.ceil((lo - origin[k]) / spacing))
         gmax[k] = np.int64(np.floor((hi - origin[k]) / spacing))
-    table_keys, table_slots, qstate, dense, logits, node_hit, block_max, voxel_max = maps
+    table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max = maps
     blo = np.empty(3, np.float64)
     bhi = np.empty(3, np.float64)
     vox_lo = np.empty(3, np.int64)
@@ -208,10 +224,10 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
                 q = qstate[s] if s >= 0 else np.uint8(0)
                 if q == VOXEL_FREE:
                     continue
-                if q != VOXEL_DECODED:
+                if s < 0 or (q != VOXEL_DECODED and ev[s] < 0):  # unknown voxel
                     if unknown_is_free:
                         continue
-                    # unknown: not free if any of its nodes is within R
+                    # not free if any of its nodes is within R
                     for x in range(kmin[0], kmax[0] + 1):
                         px = origin[0] + (vox_lo[0] + x) * spacing
                         for y in range(kmin[1], kmax[1] + 1):
@@ -221,13 +237,12 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
                                 if _point_seg_dist2(px, py, pz, ax, ay, az, dx, dy, dz, dd) <= R2:
                                     return False
                     continue
-                d = dense[s]
-                if voxel_max[d] < thr_q:
+                if voxel_max[s] < thr_q:
                     continue
                 for bx in range(kmin[0] // BLOCK, kmax[0] // BLOCK + 1):
                     for by in range(kmin[1] // BLOCK, kmax[1] // BLOCK + 1):
                         for bz in range(kmin[2] // BLOCK, kmax[2] // BLOCK + 1):
-                            if block_max[d, bx, by, bz] < thr_q:
+                            if block_max[s, bx, by, bz] < thr_q:
                                 continue
                             x0 = max(bx * BLOCK, kmin[0])
                             x1 = min(bx * BLOCK + BLOCK - 1, kmax[0])
@@ -247,7 +262,8 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
                                 for y in range(y0, y1 + 1):
                                     py = origin[1] + (vox_lo[1] + y) * spacing
                                     for z in range(z0, z1 + 1):
-                                        if logits[d, x, y, z] < thr_q and not node_hit[d, x, y, z]:
+                                        st, _ = _local_state(maps, s, x, y, z, thr_q)
+                                        if st == FREE or (st == UNKNOWN and unknown_is_free):
                                             continue
                                         pz = origin[2] + (vox_lo[2] + z) * spacing
                                         if _point_seg_dist2(px, py, pz, ax, ay, az, dx, dy, dz, dd) <= R2:

@@ -63,8 +63,12 @@ def test_integrate_allocates_tri_state(edge, sim):
     assert s["voxels_allocated"] == s["voxels_decoded"] + s["voxels_free"] + s["voxels_unknown"]
     prob, st = edge.occupancy(_probe_points(sim))
     assert set(np.unique(st)) <= {UNKNOWN, FREE, OCCUPIED} and (st == UNKNOWN).any() and (st == FREE).any()
-    assert np.all(np.isnan(prob[st == UNKNOWN])) and np.all(prob[st == FREE] < edge.tau_occ)
-    assert np.all(prob[st == OCCUPIED] >= edge.tau_occ)
+    # P_occ is the net's (NaN where not decoded): a free node is one the net calls free, or one evidence
+    # alone speaks for; unknown nodes in decoded voxels are those no ray reached
+    free_p = prob[st == FREE]
+    assert np.all((free_p < edge.tau_occ) | np.isnan(free_p)) and np.isnan(free_p).any()
+    assert np.isnan(prob[st == UNKNOWN]).any() and (~np.isnan(prob[st == UNKNOWN])).any()
+    assert np.any(prob[st == OCCUPIED] >= edge.tau_occ)
     far = np.array([[100.0, 100.0, 1.0], [101.0, 100.0, 1.0]])
     assert edge.occupancy(far)[1].tolist() == [UNKNOWN, UNKNOWN]
     assert not edge.is_free(far) and edge.is_free(far, unknown_is_free=True)
@@ -187,41 +191,103 @@ def _nearest_nodes(edge, frame, intr) -> np.ndarray:
     return np.floor((pn - edge._origin) / edge._spacing + 0.5).astype(np.int64)
 
 
-def test_measured_nodes_are_occupied(nets, sim):
-    """With measured_nodes_occupied (default) the node nearest to any return of a frame, in an encoded
-    voxel, is OCCUPIED whatever the net decodes; without it the map is the net's alone. The decoded
-    logits (and so the mesh) are the same either way."""
+def test_node_evidence_in_the_map(nets, sim):
+    """With measured_nodes_occupied (default) the node nearest to every return of the last frame reads
+    OCCUPIED whatever the net decodes and whether or not its voxel was encoded; only returns' nodes hold
+    positive evidence; evidence never frees a node the net calls occupied. Without it the map is the
+    net's alone (no evidence). The decoded logits (and so the mesh) are the same either way."""
     _, intr, frames = sim
     on = _edge(nets, frames, intr)
     off = _edge(nets, frames, intr, measured_nodes_occupied=False)
     n, m = on.map.n_dense, on.map
     assert off.map.n_dense == n and np.array_equal(off.map.logits[:n], m.logits[:n])
-    assert not off.map.node_hit.any()
+    assert off.map.n_ev == 0 and m.n_ev > n  # also voxels that held returns but were never encoded
     n_ax = on._n
-    flagged = np.argwhere(m.node_hit[:n])  # [K, 4]: dense index, local node
-    g_flagged = G.unpack_keys(m.dense_keys[flagged[:, 0]]) * n_ax + flagged[:, 1:]
+    positive = np.argwhere(m.evidence[: m.n_ev] > 0)  # [K, 4]: evidence entry, local node
+    g_pos = G.unpack_keys(m.ev_keys[positive[:, 0]]) * n_ax + positive[:, 1:]
     every = np.unique(np.concatenate([_nearest_nodes(on, f, intr) for f in frames[:N_FRAMES]]), axis=0)
     last = np.unique(_nearest_nodes(on, frames[N_FRAMES - 1], intr), axis=0)
     as_set = lambda g: {tuple(r) for r in g}  # noqa: E731
-    assert len(flagged) and as_set(g_flagged) <= as_set(every)  # only returns' nodes are flagged
-    slots = m.slots_of(G.pack_keys(last // n_ax))
-    encoded = last[(slots >= 0) & (m.dense[np.maximum(slots, 0)] >= 0)]
-    assert len(encoded) and as_set(encoded) <= as_set(g_flagged)  # the last frame's, all of them
-    # states at a threshold where the (random) net decodes about half of these nodes free
+    assert len(g_pos) and as_set(g_pos) <= as_set(every) and as_set(last) <= as_set(g_pos)
     T_map_net = np.linalg.inv(on._T_net_map)
-    p_map = (on._origin + g_flagged * on._spacing) @ T_map_net[:3, :3].T + T_map_net[:3, 3]
-    tau = float(np.clip(np.median(on.occupancy(p_map)[0]), 0.01, 0.99))
+    p_map = (on._origin + last * on._spacing) @ T_map_net[:3, :3].T + T_map_net[:3, 3]
     for e in (on, off):
-        e.set_tau_occ(tau)
+        e.set_tau_occ(0.99)  # the random net decodes nearly everything free
     p_on, s_on = on.occupancy(p_map)
     p_off, s_off = off.occupancy(p_map)
-    assert np.all(s_on == OCCUPIED) and np.array_equal(p_on, p_off)  # P_occ is the net's either way
-    assert np.any(s_off == FREE)
+    assert np.all(s_on == OCCUPIED) and np.array_equal(np.nan_to_num(p_on), np.nan_to_num(p_off))
+    assert np.any(s_off == FREE) and np.any(s_off == UNKNOWN)
     probe = _probe_points(sim, 4000, seed=6)
     s_a, s_b = on.occupancy(probe)[1], off.occupancy(probe)[1]
-    assert np.all((s_a == s_b) | ((s_a == OCCUPIED) & (s_b == FREE)))  # only ever more conservative
+    assert not np.any((s_a == FREE) & (s_b == OCCUPIED)) and np.any(s_a != s_b)
     segs = np.stack([p_map[:200], p_map[:200] + 0.01], 1)  # short segments at measured nodes
-    assert not on.is_free_batch(segs).any() and off.is_free_batch(segs).any()
+    assert not on.is_free_batch(segs, unknown_is_free=True).any() and off.is_free_batch(segs).any()
+
+
+def _points_edge(nets, **kw):
+    """An Edge whose map frame is the network frame (voxel (i, j, k) spans [i, i + 1) x ... in map metres)."""
+    e = Edge(EdgeConfig(T_net_map=np.eye(4).tolist(), **kw), models=nets)
+    e.set_tau_occ(0.99)  # the random net decodes (nearly) everything free: what blocks is the evidence
+    return e
+
+
+def _wall(x0, x1, y0, y1, z, step=0.01):
+    x, y = np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step), indexing="ij")
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+
+
+def test_return_below_the_update_threshold_stays_blocked(nets):
+    """An object seen by one frame with too few of its points to encode its voxel, then a frame that
+    encodes that voxel without seeing the object: the segment through the object stays blocked (it was
+    answered free when only encoded voxels kept their returns' nodes)."""
+    e = _points_edge(nets, accumulate_below_threshold=False)
+    obj = np.array([[2.51, 0.51, 0.91], [2.51, 0.53, 0.91], [2.53, 0.51, 0.91]])  # voxel (2,0,0), near its top
+    wall = _wall(-1.0, 1.0, -1.0, 1.0, 0.5)                              # voxels (-1..0, -1..0, 0)
+    e.integrate_points(np.concatenate([wall, obj]), np.array([0.0, 0.0, 3.0]))
+    key = G.pack_keys(np.array([[2, 0, 0]]))
+    slot = e.map.slots_of(key)[0]
+    assert slot >= 0 and e.map.dense[slot] < 0  # it held returns, below the 5% threshold: not encoded
+    floor = _wall(2.05, 2.95, 0.05, 0.95, 0.05)                          # the same voxel's bottom
+    e.integrate_points(floor, np.array([2.5, 0.5, -0.9]))                # from below: no ray reaches the object
+    assert e.map.qstate[e.map.slots_of(key)[0]] == 2                     # encoded and decoded now
+    through = np.array([[2.3, 0.51, 0.91], [2.7, 0.51, 0.91]])
+    assert not e.is_free(through, unknown_is_free=True) and not e.is_free(through)
+    assert e.occupancy(obj)[1].tolist() == [OCCUPIED] * 3
+
+
+def test_rays_clear_a_stray_return_and_unseen_stays_unknown(nets):
+    """A return that later frames' rays clearly pass through (2 frames with hit_logodds 2) stops
+    blocking; the nodes behind a wall no ray reached stay unknown although the net decodes them."""
+    e = _points_edge(nets)
+    sensor = np.array([0.5, 0.5, 3.8])
+    wall = _wall(0.05, 0.95, 0.05, 0.95, 0.3)
+    stray = np.array([[0.5, 0.5, 1.5]])
+    e.integrate_points(np.concatenate([wall, stray]), sensor)
+    _, st = e.occupancy(stray)
+    assert st[0] == OCCUPIED
+    for k in range(2):
+        e.integrate_points(wall + [0.0, 0.0, 0.001 * k], sensor)
+        _, st = e.occupancy(stray)
+        assert st[0] == (OCCUPIED if k == 0 else FREE)
+    _, st = e.occupancy(np.array([[0.5, 0.5, 0.3], [0.5, 0.5, 0.1], [0.5, 0.5, 0.5]]))
+    assert st.tolist() == [OCCUPIED, UNKNOWN, FREE]  # the wall, behind it, in front of it
+
+
+def test_pending_points_encode_a_voxel_no_frame_could(nets):
+    """A voxel that receives a few points in each of many frames (below the per-frame threshold every
+    time) is encoded once the points it gathered pass the threshold; without accumulation it never is."""
+    key = G.pack_keys(np.array([[2, 0, 0]]))
+    encoded = {}
+    for acc in (True, False):
+        e = _points_edge(nets, accumulate_below_threshold=acc)
+        rng = np.random.default_rng(0)
+        for k in range(12):
+            wall = _wall(-1.0, 1.0, -1.0, 1.0, 0.5, step=0.02)            # 10,000 points
+            few = rng.uniform([2.1, 0.1, 0.1], [2.9, 0.9, 0.2], (60, 3))   # 60 < 5% of them, every frame
+            e.integrate_points(np.concatenate([wall, few]), np.array([0.0, 0.0, 3.0]))
+        s = e.map.slots_of(key)[0]
+        encoded[acc] = bool(s >= 0 and e.map.dense[s] >= 0 and e.map.qstate[s] == 2)
+    assert encoded == {True: True, False: False}
 
 
 def test_latent_cell_weights_in_the_map(nets, sim):
@@ -267,19 +333,30 @@ def test_save_load_round_trip_and_corrupt_file(edge, nets, sim, tmp_path):
     s1, s2 = edge.stats(), e2.stats()
     for k in ("frames", "voxels_allocated", "voxels_encoded", "voxels_free", "voxels_decoded", "voxels_unknown"):
         assert s1[k] == s2[k], k
-    n = edge.map.n_dense
-    assert edge.map.node_hit[:n].any() and np.array_equal(e2.map.node_hit[:n], edge.map.node_hit[:n])
-    assert np.array_equal(e2.map.block_max[:n], edge.map.block_max[:n])
-    # a map saved before measured nodes existed (no node_hit array) loads with none; a bad one is refused
+    n, m2 = edge.map.n_dense, e2.map
+    for name in ("evidence", "ev", "ev_keys", "block_max", "voxel_max"):
+        assert np.array_equal(getattr(m2, name)[: m2.n_ev if name in ("evidence", "ev_keys") else m2.n_slots],
+                              getattr(edge.map, name)[: edge.map.n_ev if name in ("evidence", "ev_keys")
+                                                      else edge.map.n_slots]), name
+    # a map saved before node evidence (node_hit per encoded voxel, or nothing) keeps its old meaning: its
+    # measured nodes are hits, decoded voxels are the net's elsewhere, voxels never decoded stay unknown
     from nbx_edge import mapfile
 
     meta, arrays = mapfile.load(p)
-    old = {k: v for k, v in arrays.items() if k != "node_hit"}
-    mapfile.save(tmp_path / "old.nbxmap", meta, old)
-    assert not Edge.load(tmp_path / "old.nbxmap", models=nets).map.node_hit.any()
-    mapfile.save(tmp_path / "bad.nbxmap", meta, {**old, "node_hit": arrays["node_hit"][:, :3].copy()})
+    old = {k: v for k, v in arrays.items() if k not in ("evidence", "ev", "ev_keys")}
+    node_hit = np.zeros(arrays["logits"].shape, np.bool_)
+    node_hit[0, 3, 4, 5] = True
+    mapfile.save(tmp_path / "old.nbxmap", meta, {**old, "node_hit": node_hit})
+    e3 = Edge.load(tmp_path / "old.nbxmap", models=nets)
+    assert e3.map.n_ev == n and np.count_nonzero(e3.map.evidence[:n] > 0) == 1
+    assert np.count_nonzero(e3.map.evidence[:n] == 0) == (e3.map.qstate[e3.map.slots_of(e3.map.dense_keys[:n])]
+                                                          == 2).sum() * edge._n ** 3 - 1
+    mapfile.save(tmp_path / "bad.nbxmap", meta, {**old, "node_hit": node_hit[:, :3].copy()})
     with pytest.raises(MapFileError, match="node_hit"):
         Edge.load(tmp_path / "bad.nbxmap", models=nets)
+    mapfile.save(tmp_path / "bad_ev.nbxmap", meta, {**arrays, "evidence": arrays["evidence"][:, :3].copy()})
+    with pytest.raises(MapFileError, match="evidence"):
+        Edge.load(tmp_path / "bad_ev.nbxmap", models=nets)
     assert np.array_equal(e2.map.weight_sum[:n], edge.map.weight_sum[:n])
     # a map saved before cell weights (no weight_sum) was a plain mean: it loads with weight_sum = count
     plain = {k: v for k, v in arrays.items() if k != "weight_sum"}
@@ -493,7 +570,7 @@ def test_bench_json(sim, random_models_dir, tmp_path, capsys):
     _, intr, frames = sim
     write_redwood_folder(tmp_path / "seq", frames[:2], intrinsics=intr)
     out = run_bench(data=str(tmp_path / "seq"), frames=2, models=random_models_dir, precision="fp32",
-                    json_only=True, baseline_frames=0)
+                    json_only=True, baseline_frames=1)
     import json
 
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(out))
@@ -502,6 +579,9 @@ def test_bench_json(sim, random_models_dir, tmp_path, capsys):
               "stage_ms_per_frame"):
         assert out[k] is not None, k
     assert out["frames"] == 2 and out["scalar_equals_batch"] and out["voxels_encoded_per_frame"] > 0
+    ev = out["evidence_cost_same_run"]                  # the node evidence's memory and time per frame
+    assert ev["frames"] == 1 and ev["evidence_stage_ms_per_frame"] > 0 and ev["frame_ms_mean_without"] > 0
+    assert out["bytes_per_entry"]["evidence"] == 2 * 25 ** 3 + 8 and out["voxels"]["voxels_with_evidence"] > 0
     assert out["is_free_true_segments"] > 0 and out["is_free_true_us_p99"] >= out["is_free_true_us_p50"] > 0
     m = out["machine"]                                  # figures of different CPUs are not comparable
     assert m["cpu"] and out["cpu_count"] == os.cpu_count() and set(m["isa"]) <= set(bench.ISA_FLAGS)

@@ -6,7 +6,7 @@ import pytest
 from nbx_edge import geometry as G
 from nbx_edge.cell_pooling import point_cells
 from nbx_edge.neural_map import (LOGIT_SCALE, VOXEL_DECODED, VOXEL_FREE, VOXEL_UNKNOWN, NeuralMap,
-                                 block_summary, hash_lookup, latent_cell_weights, quantize_logits,
+                                 cull_summary, hash_lookup, latent_cell_weights, quantize_logits,
                                  quantized_threshold)
 
 
@@ -101,8 +101,7 @@ def test_tri_state_publication_rules():
     assert list(m.qstate[:4]) == [VOXEL_FREE, VOXEL_FREE, VOXEL_UNKNOWN, VOXEL_UNKNOWN]
     # decoding publishes voxel 3
     q = quantize_logits(np.full((1, 5, 5, 5), -4.0, np.float32))
-    bm, vm = block_summary(q, np.zeros(q.shape, np.bool_), m.nb)
-    m.publish(dense_idx=d, logits_q=q, block_max=bm, voxel_max=vm)
+    m.publish(m.stage(grids_idx=d, grids=q))
     assert m.qstate[3] == VOXEL_DECODED and not m.dirty[d[0]]
     # a later hit in a free voxel makes it unknown again (measured surface is never free)
     m.publish(hit_slots=s[:1], observed_slots=s)
@@ -120,7 +119,8 @@ def test_logit_quantization_is_conservative():
     thr = np.log(0.05 / 0.95)
     tq = quantized_threshold(thr)
     assert np.all(x[q < tq] < thr)  # "free" in the quantized domain implies free in float
-    bm, vm = block_summary(q[:125].reshape(1, 5, 5, 5), np.zeros((1, 5, 5, 5), np.bool_), 1)
+    bm, vm = cull_summary(np.zeros((1, 5, 5, 5), np.int8), np.array([True]), q[:125].reshape(1, 5, 5, 5),
+                          np.array([True]), 1)
     assert bm[0, 0, 0, 0] == q[:125].max() == vm[0]
 
 
@@ -147,35 +147,65 @@ def test_boundary_blend_weights():
     assert prob[0, 0, c, c] == pytest.approx(p0, abs=1e-3)  # no neighbour at x = -1: own value
 
 
-def test_measured_nodes():
-    """measured_nodes flags the nearest node of each return, in voxels with latent storage only, not
-    those already measured (numpy reference); publishing them sets node_hit and raises the block and
-    voxel maxima (queries cannot cull those blocks); compaction keeps them with their voxels."""
-    from nbx_edge.neural_map import measured_nodes
+def test_frame_evidence():
+    """frame_evidence: a hit at the node nearest to each return (numpy reference), misses on the nodes a
+    ray's segment crosses before its end node (checked against dense samples along each ray), seen only
+    within the margin, all in voxels with evidence storage only; each node once with its highest code,
+    the scratch zero afterwards. updated_evidence's rules; culls; compaction keeps the evidence."""
+    from nbx_edge.neural_map import (CODE_HIT, CODE_MISS, CODE_SEEN, CULL_OCCUPIED, EV_UNSEEN, frame_evidence,
+                                     updated_evidence)
 
     n, t = 5, 0.2
     origin = np.zeros(3)
     m = NeuralMap(n)
     s = m.allocate(G.pack_keys(np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1]])))
-    m.allocate_dense(s[:2])  # voxel (0,1,1) is allocated without latents
+    m.allocate_evidence(s[:2])  # voxel (0,1,1) is allocated without evidence
     rng = np.random.default_rng(0)
     pts = rng.uniform([0.0, 0.0, 0.9], [2.0, 2.0, 2.1], (3000, 3))
-    for p in (pts, pts.astype(np.float32)):
-        a = measured_nodes(p, origin, t, n, m.table_keys, m.table_slots, m.dense, m.node_hit)
-        g = np.floor((p.astype(np.float64) - origin) / t + 0.5).astype(np.int64)
+    n3 = n ** 3
+
+    def flat_of(g):
         slot = m.slots_of(G.pack_keys(g // n))
-        d = m.dense[np.maximum(slot, 0)]
-        keep = (slot >= 0) & (d >= 0)
+        e = m.ev[np.maximum(slot, 0)]
         loc = g - (g // n) * n
-        ref = np.unique((((d * n + loc[:, 0]) * n + loc[:, 1]) * n + loc[:, 2])[keep])
-        assert len(ref) > 50 and not keep.all() and np.array_equal(a, ref)
-    m.block_max[:2] = -5
-    m.voxel_max[:2] = -5
-    m.publish(hit_nodes=a)
-    assert m.node_hit.reshape(-1)[a].all() and m.node_hit.sum() == len(a)
-    assert set(np.unique(a // n ** 3)) == {0, 1} and np.all(m.voxel_max[:2] == 32767)
-    bm, vm = block_summary(np.full((2, n, n, n), -5, np.int16), m.node_hit[:2], m.nb)
-    assert np.array_equal(bm, m.block_max[:2]) and np.array_equal(vm, m.voxel_max[:2])
-    assert measured_nodes(pts, origin, t, n, m.table_keys, m.table_slots, m.dense, m.node_hit).size == 0
+        ok = (slot >= 0) & (e >= 0)
+        return (((e * n + loc[:, 0]) * n + loc[:, 1]) * n + loc[:, 2])[ok], ok
+
+    for p in (pts, pts.astype(np.float32)):
+        flat, codes = frame_evidence(p, np.zeros((0, 3), np.float32), origin, origin, t, n, m.table_keys,
+                                     m.table_slots, m.ev, m.ev_scratch, 0.0, 64)
+        ref, ok = flat_of(np.floor((p.astype(np.float64) - origin) / t + 0.5).astype(np.int64))
+        assert len(ref) > 50 and not ok.all() and np.array_equal(flat, np.unique(ref))
+        assert np.all(codes == CODE_HIT) and not m.ev_scratch.any()
+    sensor = np.array([0.1, 0.1, 1.05])
+    rays = rng.uniform([0.3, 0.0, 1.0], [1.9, 0.9, 1.9], (40, 3)).astype(np.float32)
+    margin = 0.25
+    flat, codes = frame_evidence(rays[:5].astype(np.float64), rays, sensor, origin, t, n, m.table_keys, m.table_slots,
+                                 m.ev, m.ev_scratch, margin, 64)
+    assert np.array_equal(flat, np.unique(flat)) and not m.ev_scratch.any()
+    got = dict(zip(flat.tolist(), codes.tolist()))
+    hits, _ = flat_of(np.floor(rays[:5] / t + 0.5).astype(np.int64))
+    assert all(got[f] == CODE_HIT for f in hits)
+    for r in rays[5:]:  # samples strictly inside the crossed cells: misses before the margin, seen in it
+        length = np.linalg.norm(r - sensor)
+        end_node = np.floor(r / t + 0.5).astype(np.int64)
+        u_miss = 1.0 - (margin + 1.01 * t * 3 ** 0.5) / length  # the last sample whose cell ends before the margin
+        for u, code in ((np.linspace(0.0, u_miss, 60) if u_miss > 0 else np.zeros(0), CODE_MISS),
+                        (np.linspace(max(0.0, 1.0 - margin / length), 1.0, 40), CODE_SEEN)):
+            g = np.floor((sensor + u[:, None] * (r - sensor)) / t + 0.5).astype(np.int64)
+            g = g[np.any(g != end_node, axis=1)]
+            f, _ = flat_of(g)
+            assert all(got.get(x, 0) >= code for x in f.tolist())
+    assert {CODE_MISS, CODE_SEEN} <= set(codes.tolist())
+    # log-odds: a hit is positive whatever came before, misses bring it down to EV_MIN, seen only ends unseen
+    v = np.array([EV_UNSEEN, -4, 5, 6, EV_UNSEEN, 3, -2, EV_UNSEEN, 1], np.int8)
+    c = np.array([CODE_HIT] * 4 + [CODE_MISS] * 3 + [CODE_SEEN] * 2, np.uint8)
+    assert updated_evidence(v, c, 2).tolist() == [2, 2, 6, 6, -1, 2, -3, 0, 1]
+    m.publish(m.stage(flat, codes))
+    assert np.array_equal(m.evidence.reshape(-1)[flat], updated_evidence(np.full(len(flat), EV_UNSEEN), codes, 2))
+    e_hit = np.unique(hits // n3)
+    assert np.all(m.voxel_max[s[:2]] == CULL_OCCUPIED) and np.all(m.block_max[m.slots_of(m.ev_keys[e_hit])].max() ==
+                                                                  CULL_OCCUPIED)
     c = m.compacted(np.array([False, True, True]))
-    assert np.array_equal(c.node_hit[0], m.node_hit[1])
+    assert c.n_ev == 1 and np.array_equal(c.evidence[c.ev[0]], m.evidence[m.ev[1]]) and c.ev[1] == -1
+    assert np.array_equal(c.block_max[0], m.block_max[1])

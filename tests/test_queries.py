@@ -5,7 +5,7 @@ import pytest
 
 from nbx_edge import geometry as G
 from nbx_edge import queries as Q
-from nbx_edge.neural_map import NeuralMap, block_summary, measured_nodes, quantize_logits, quantized_threshold
+from nbx_edge.neural_map import EV_UNSEEN, NeuralMap, frame_evidence, quantize_logits, quantized_threshold
 
 N = 10
 T = 0.1  # node spacing (voxel 1 m, 10 nodes)
@@ -16,8 +16,9 @@ MEASURED = (1.71, 1.31, 0.22)
 
 @pytest.fixture(scope="module")
 def world():
-    """Voxels x in 0..3, y,z in 0..1: (0,*,*) free, (1,*,*) decoded with a box obstacle,
-    (2,0,0) unknown (held points, never encoded), everything else absent (unknown)."""
+    """Voxels x in 0..3, y,z in 0..1: (0,*,*) free, (1,*,*) decoded with a box obstacle (and node
+    evidence in (1,1,0)), (2,0,0) unknown (held points, never encoded, no evidence), (2,1,0) evidence
+    alone, everything else absent (unknown)."""
     m = NeuralMap(N)
     free = [(0, j, k) for j in range(2) for k in range(2)]
     dec = [(1, j, k) for j in range(2) for k in range(2)]
@@ -29,12 +30,24 @@ def world():
     lg[0, 4:7, 3:6, 5:9] = 2.0  # obstacle in (1,0,0): nodes x 1.4..1.6, y 0.3..0.5, z 0.5..0.8
     lg[3, 9, 9, 9] = 0.0  # single occupied node at (1.9, 1.9, 1.9)
     q = quantize_logits(lg)
-    bm, vm = block_summary(q, np.zeros(q.shape, np.bool_), m.nb)
-    m.publish(hit_slots=s_unk, observed_slots=np.concatenate([s_free, s_dec, s_unk]), dense_idx=d, logits_q=q,
-              block_max=bm, voxel_max=vm)
-    # a measured return at (1.71, 1.31, 0.22): its nearest node (1.7, 1.3, 0.2) is decoded free (-6)
-    nodes = measured_nodes(np.array([MEASURED]), ORIGIN, T, N, m.table_keys, m.table_slots, m.dense, m.node_hit)
-    m.publish(hit_nodes=nodes)
+    m.publish(m.stage(grids_idx=d, grids=q), hit_slots=s_unk, observed_slots=np.concatenate([s_free, s_dec, s_unk]))
+    # a measured return at (1.71, 1.31, 0.22): its nearest node (1.7, 1.3, 0.2) is decoded free (-6); its
+    # voxel (1,1,0) has evidence, every node seen (L = 0) but that one, a hit
+    s_ret = m.slots_of(G.pack_keys(np.array([(1, 1, 0)])))
+    m.allocate_evidence(s_ret)
+    m.evidence[m.ev[s_ret]] = 0
+    flat, codes = frame_evidence(np.array([MEASURED]), np.zeros((0, 3), np.float32), np.zeros(3), ORIGIN, T, N,
+                                 m.table_keys, m.table_slots, m.ev, m.ev_scratch, 0.0, 64)
+    m.publish(m.stage(flat, codes))
+    m.evidence[m.ev[s_ret[0]], :, :, 8:] = EV_UNSEEN  # nodes z 0.8-0.9 of that voxel: no ray reached them
+    # voxel (2,1,0): returns below the update threshold, never encoded: evidence alone (nodes x < 0.5 seen
+    # empty, one hit at (2.7, 1.5, 0.5), the rest unseen)
+    s_ev = m.allocate(G.pack_keys(np.array([(2, 1, 0)])))
+    m.allocate_evidence(s_ev)
+    m.evidence[m.ev[s_ev[0]], :5] = -1
+    m.evidence[m.ev[s_ev[0]], 7, 5, 5] = 2
+    m.publish(hit_slots=s_ev, observed_slots=s_ev)
+    m.refresh_culls(np.concatenate([s_ret, s_ev]))
     return m
 
 
@@ -68,6 +81,22 @@ def test_measured_node_is_occupied_whatever_the_net_decodes(world):
     assert not Q.is_free_one(maps, *beside, 0.15, False, ORIGIN, T, N, THR)  # the radius reaches the node
     rng_, st = Q.ray_ranges(maps, np.array([1.7, 1.3, 0.05]), np.array([[0.0, 0.0, 1.0]]), 1.0, 0.05, ORIGIN, T, N, THR)
     assert st[0] == Q.OCCUPIED and rng_[0] == pytest.approx(0.1)  # z 0.15 is the first sample rounding to it
+
+
+def test_evidence_rules(world):
+    """Unseen nodes are unknown also where the net decoded them (P_occ stays the net's); in a voxel
+    with evidence alone, seen nodes without a return are free, a hit is occupied, the rest unknown."""
+    prob, st = _occ(world, [[1.5, 1.5, 0.85], [1.5, 1.5, 0.5], [2.2, 1.5, 0.5], [2.7, 1.5, 0.5], [2.7, 1.5, 0.3]])
+    assert list(st) == [Q.UNKNOWN, Q.FREE, Q.FREE, Q.OCCUPIED, Q.UNKNOWN]
+    assert prob[0] == pytest.approx(1 / (1 + np.exp(6.0)), abs=1e-3) and np.isnan(prob[2:]).all()
+    maps = world.query_arrays()
+
+    def free(a, b, r=0.0, unk=False):
+        return Q.is_free_one(maps, np.array(a, float), np.array(b, float), r, unk, ORIGIN, T, N, THR)
+
+    assert free([2.05, 1.1, 0.2], [2.35, 1.8, 0.8]) and not free([2.05, 1.1, 0.2], [2.6, 1.8, 0.8])
+    assert free([2.05, 1.1, 0.2], [2.6, 1.2, 0.8], unk=True) and not free([2.6, 1.5, 0.5], [2.8, 1.5, 0.5], unk=True)
+    assert not free([1.2, 1.5, 0.5], [1.8, 1.5, 0.9]) and free([1.2, 1.5, 0.5], [1.6, 1.5, 0.9], unk=True)
 
 
 def _brute_is_free(m, a, b, r, unknown_is_free):
