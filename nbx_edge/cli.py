@@ -188,6 +188,8 @@ def eval_cmd(
                                         help="nbx queries block the nodes nearest to measured returns (the runtime's "
                                         "default); --no-measured-nodes scores the net's occupancy alone"),
     precision: str = typer.Option("int8", "--precision", help="nbx model precision: int8 | fp32"),
+    edge_option: list[str] = typer.Option([], "--edge", help="nbx: any EdgeConfig field as KEY=VALUE (YAML value), "
+                                          "e.g. --edge evidence_miss_margin_m=0.04; repeat for several"),
     tau_occ: str = typer.Option(None, "--tau-occ", help="nbx occupancy threshold(s), comma-separated: each is "
                                 "scored on the same map (default: the models' tau_occ)"),
     samples: int = typer.Option(500_000, "--samples", help="surface samples per mesh"),
@@ -208,7 +210,8 @@ def eval_cmd(
             progress=not quiet, method_options={"models_dir": models, "sampling_ratio": input_fraction,
                                                 "model_precision": precision, "decode_every_frame": decode_every_frame,
                                                 "queries_per_axis": queries,
-                                                "edge_overrides": {"measured_nodes_occupied": measured_nodes,
+                                                "edge_overrides": {**_edge_options(edge_option),
+                                                                   "measured_nodes_occupied": measured_nodes,
                                                                    **({} if update_threshold is None else
                                                                       {"voxel_update_threshold": update_threshold}),
                                                                    **({} if unobserved_weight is None else
@@ -219,6 +222,26 @@ def eval_cmd(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     typer.echo(f"wrote {out}/results.json, {out}/table.md, {out}/recall_vs_sigma.png, {out}/safety_vs_sigma.png")
+
+
+def _edge_options(items: list[str]) -> dict:
+    """['key=value', ...] -> {key: YAML value}, each key an EdgeConfig field (checked here, by name)."""
+    import dataclasses
+
+    import yaml
+
+    from nbx_edge.config import EdgeConfig
+
+    known = {f.name for f in dataclasses.fields(EdgeConfig)}
+    out = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or key.strip() not in known:
+            raise ValueError(f"--edge takes KEY=VALUE with KEY an EdgeConfig field ({', '.join(sorted(known))}), "
+                             f"got {item!r}")
+        out[key.strip()] = yaml.safe_load(value)
+    EdgeConfig(**out)  # a bad value is named now, before any work
+    return out
 
 
 def _floats(option: str, text: str) -> tuple[float, ...]:

@@ -24,6 +24,7 @@ import numpy as np
 from nbx_edge import frames
 
 PRECISIONS = ("int8", "fp32")
+EVIDENCE_FLOOR_MISSES = 4  # node log-odds never go below -4 misses (neural_map.EV_MIN)
 # T_net_map for the Redwood apartment frames (their world frame -> y-up network frame): the golden
 # alignment A = T_y(2.7) R_z(0) R_y(-32.6 deg) R_x(-35 deg) diag(1,-1,-1,1), applied as A @ T_world_cam.
 REDWOOD_T_NET_WORLD = [[0.842452397, -0.309026227, 0.44133519, 0.0],
@@ -77,6 +78,8 @@ class EdgeConfig:
     #                                once before it reads free again (clamped at 3x this)
     evidence_miss_margin_m: float = 0.08  # the last this many metres before a ray's return see nodes but
     #                                       clear none (depth noise, grazing rays)
+    evidence_clears_net_misses: int = 0  # k in 1..4: a node whose rays missed it in k more frames than they
+    #                                      hit it reads free even where the net decodes it occupied; 0: never
     # Models.
     model_dir: str | None = None  # exported ONNX models; None: the bundled default
     model_precision: str = "int8"  # "int8" (static QDQ) | "fp32"
@@ -91,15 +94,10 @@ class EdgeConfig:
         if self.map_frame not in frames.MAP_FRAMES:
             raise ConfigError(f"map_frame must be one of {frames.MAP_FRAMES}, got {self.map_frame!r}")
         if self.T_net_map is not None:
-            T = np.asarray(self.T_net_map, dtype=np.float64)
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                raise ConfigError(f"T_net_map must be a finite 4x4 matrix, got shape {T.shape}")
-            R = T[:3, :3]
-            if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-5) \
-                    or np.linalg.det(R) < 0:
-                raise ConfigError("T_net_map must be a rigid transform (orthonormal rotation, det +1, "
-                                  "last row 0 0 0 1)")
-            self.T_net_map = T.tolist()
+            try:
+                self.T_net_map = frames.rigid_transform(self.T_net_map, "T_net_map").tolist()
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
         origin = tuple(float(v) for v in np.asarray(self.lattice_origin_net_m, dtype=np.float64).ravel())
         if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
             raise ConfigError(f"lattice_origin_net_m must be 3 finite numbers, got {self.lattice_origin_net_m!r}")
@@ -117,6 +115,10 @@ class EdgeConfig:
                 or not 1 <= self.evidence_hit_logodds <= 40:
             raise ConfigError(f"evidence_hit_logodds must be an integer in [1, 40], got {self.evidence_hit_logodds!r}")
         _check_range("evidence_miss_margin_m", self.evidence_miss_margin_m, 0.0, 10.0)
+        if not isinstance(self.evidence_clears_net_misses, int) or isinstance(self.evidence_clears_net_misses, bool) \
+                or not 0 <= self.evidence_clears_net_misses <= EVIDENCE_FLOOR_MISSES:
+            raise ConfigError(f"evidence_clears_net_misses must be an integer in [0, {EVIDENCE_FLOOR_MISSES}], "
+                              f"got {self.evidence_clears_net_misses!r}")
         if self.boundary_interpolation and self.input_size_m <= self.voxel_size_m:
             raise ConfigError("boundary_interpolation needs input_size_m > voxel_size_m")
         _check_range("depth_min_m", self.depth_min_m, 0.0, 100.0)

@@ -22,6 +22,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from nbx_edge.frames import rigid_transform
 from nbx_edge.intrinsics import PRIMESENSE, Intrinsics
 
 _DEPTH_RE = re.compile(r"^frame-(\d{6})\.depth\.png$")
@@ -76,9 +77,9 @@ def write_depth_png(path, depth_mm: np.ndarray) -> None:
     iio.imwrite(Path(path), d, plugin="pillow")
 
 
-def read_pose(path, rigid_tol: float = 1e-4) -> np.ndarray:
-    """T_world_cam [4,4] float64 from a pose text file; ValueError naming the file if it is not
-    a finite rigid transform (orthonormal rotation within rigid_tol, last row 0 0 0 1)."""
+def read_pose(path) -> np.ndarray:
+    """T_world_cam [4,4] float64 from a pose text file, re-orthonormalised; ValueError naming the file
+    if it is not a finite rigid transform (frames.rigid_transform)."""
     path = Path(path)
     try:
         T = np.loadtxt(path, dtype=np.float64)
@@ -86,12 +87,7 @@ def read_pose(path, rigid_tol: float = 1e-4) -> np.ndarray:
         raise ValueError(f"{path}: cannot parse pose ({e})") from e
     if T.shape != (4, 4):
         raise ValueError(f"{path}: pose must be a 4x4 matrix, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{path}: pose has non-finite entries")
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(R.T @ R, np.eye(3), atol=rigid_tol) or np.linalg.det(R) < 0:
-        raise ValueError(f"{path}: pose is not a rigid transform (rotation not orthonormal or bad last row)")
-    return T
+    return rigid_transform(T, f"{path}: pose")
 
 
 def write_pose(path, T: np.ndarray) -> None:

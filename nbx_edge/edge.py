@@ -32,6 +32,7 @@ from nbx_edge import geometry as geo
 from nbx_edge import neural_map as nm
 from nbx_edge import queries as qry
 from nbx_edge.config import EdgeConfig
+from nbx_edge.frames import rigid_transform
 from nbx_edge.intrinsics import Intrinsics
 from nbx_edge.neural_map import NeuralMap, quantize_logits, quantized_threshold
 from nbx_edge.pending import PendingPoints
@@ -74,7 +75,8 @@ class Edge:
         self._origin = np.asarray(self.config.lattice_origin_net_m, np.float64)
         self._spacing = self.config.query_spacing_m
         self._n = self.config.queries_per_axis
-        self.map = NeuralMap(self._n, band_nodes=boundary.band_nodes(self.config))
+        self.map = NeuralMap(self._n, band_nodes=boundary.band_nodes(self.config),
+                             clears_net_misses=self.config.evidence_clears_net_misses)
         self._write_lock = threading.RLock()
         self._helper = ThreadPoolExecutor(1, thread_name_prefix="nbx-front")   # see the module docstring
         self._returns_buf = np.empty((0, 3), np.float64)   # integrate's per-frame returns (writer only)
@@ -113,15 +115,18 @@ class Edge:
                                np.float32(cfg.latent_unobserved_weight))
         geo.points_in_volumes(pts, ilo, ihi)
         scratch = NeuralMap(self._n, capacity=4, dense_capacity=1, band_nodes=self.map.band_nodes,
-                            evidence_capacity=1)
+                            evidence_capacity=1, clears_net_misses=self.map.clears_net_misses)
         slot = scratch.allocate(geo.pack_keys(np.zeros((1, 3), np.int64)))  # its hash insert and lookup
         scratch.allocate_evidence(slot)                        # voxel (0,0,0) holds pts: the update kernels run
         for returns in (pts, pts.astype(np.float64)):  # integrate_points' and integrate's
-            flat, codes = nm.frame_evidence(returns, pts, np.zeros(3), self._origin, self._spacing, self._n,
-                                            scratch.table_keys, scratch.table_slots, scratch.ev, scratch.ev_scratch,
-                                            cfg.evidence_miss_margin_m, 8)
-        scratch.publish(scratch.stage(flat, codes, cfg.evidence_hit_logodds), np.zeros(0, np.int64),
-                        np.zeros(0, np.int64))
+            touched = nm.frame_evidence(returns, pts, np.zeros(3), self._origin, self._spacing, self._n,
+                                        scratch.table_keys, scratch.table_slots, scratch.ev, scratch.ev_scratch,
+                                        scratch.ev_touched, cfg.evidence_miss_margin_m, 8)
+        for depth in (np.ones((2, 2), np.uint16), np.ones((2, 2), np.float32)):
+            touched = np.union1d(touched, nm.projective_evidence(
+                depth, 1.0, 1.0, 1.0, 0.5, 0.5, np.eye(4), 0.0, 3.0, self._origin, self._spacing, self._n,
+                scratch.ev_keys, scratch.n_ev, scratch.ev_scratch, scratch.ev_touched, cfg.evidence_miss_margin_m))
+        scratch.publish(scratch.stage(touched, cfg.evidence_hit_logodds), np.zeros(0, np.int64), np.zeros(0, np.int64))
         if scratch.band_nodes >= 0:                            # boundary interpolation's blending
             boundary.neighbours_to_reblend(ijk, scratch.table_keys, scratch.table_slots, scratch.dense,
                                            scratch.has_raw)
@@ -173,7 +178,8 @@ class Edge:
                                                              n * i // w, n * (i + 1) // w))
             pts = returns[geo.sample_without_replacement(pix.shape[0], k, seed)].astype(np.float32)
             self._tick("sample", t0)
-            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns)
+            view = (depth, units, intrinsics, np.ascontiguousarray(np.linalg.inv(T_net_cam)))
+            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns, view)
 
     def integrate_points(self, points_map: np.ndarray, sensor_origin: np.ndarray, stamp=None) -> dict:
         """Fuse already sampled points [N,3] (map frame) seen from sensor_origin [3] (map frame).
@@ -192,10 +198,11 @@ class Edge:
             o_net = geo.transform_points_f64(self._T_net_map, np.ascontiguousarray(origin[None]))[0]
             return self._integrate_net(pts_net, o_net, stamp)
 
-    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None) -> dict:
+    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None, view=None) -> dict:
         """Bin, allocate, encode, decode and publish network-frame points pts [N,3] float32 (the
-        sample: the encoder's input and the rays of the misses); returns [M,3]: every measured point
-        of the frame (default: pts), whose voxels are never called free and whose nodes are hits."""
+        sample: the encoder's input); returns [M,3]: every measured point of the frame (default: pts),
+        whose voxels are never called free and whose nodes are hits. Misses: by projection into view
+        (depth, units per m, intrinsics, T_cam_net) for a depth frame, else along the rays to pts."""
         cfg = self.config
         t0 = time.perf_counter()
         if pts.shape[0]:
@@ -233,9 +240,7 @@ class Edge:
         m = self.map  # read without the query lock: only this (writer) thread mutates it
         # the node evidence reads the map's hash table and evidence index and writes only its scratch,
         # which neither the encoder nor accumulate touch: it runs beside them, collected before the decode
-        evidence = (self._helper.submit(_timed, nm.frame_evidence, returns, pts, sensor_net, self._origin,
-                                        self._spacing, self._n, m.table_keys, m.table_slots, m.ev, m.ev_scratch,
-                                        cfg.evidence_miss_margin_m, MAX_NODES_PER_RAY)
+        evidence = (self._helper.submit(_timed, self._frame_evidence, returns, pts, sensor_net, view)
                     if cfg.measured_nodes_occupied else None)
         try:
             t0 = time.perf_counter()
@@ -257,6 +262,20 @@ class Edge:
         self._last_stamp = stamp
         return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0] + p_keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
+
+    def _frame_evidence(self, returns, pts, sensor_net, view) -> np.ndarray:
+        """The frame's node codes into the map's scratch (helper thread); the evidence entries touched."""
+        cfg, m = self.config, self.map
+        touched = nm.frame_evidence(returns, pts if view is None else pts[:0], sensor_net, self._origin, self._spacing,
+                                    self._n, m.table_keys, m.table_slots, m.ev, m.ev_scratch, m.ev_touched,
+                                    cfg.evidence_miss_margin_m, MAX_NODES_PER_RAY)
+        if view is None:
+            return touched
+        depth, units, K, T_cam_net = view
+        seen = nm.projective_evidence(depth, units, K.fx, K.fy, K.cx, K.cy, T_cam_net, cfg.depth_min_m, cfg.depth_max_m,
+                                      self._origin, self._spacing, self._n, m.ev_keys, m.n_ev, m.ev_scratch,
+                                      m.ev_touched, cfg.evidence_miss_margin_m)
+        return np.union1d(touched, seen)
 
     def _encode_into(self, keys, crop_pts, crop_index, dense) -> None:
         """Encode the crops of voxels keys [B] (points crop_pts [M,3] float32, crop_index [M]) and add
@@ -358,8 +377,7 @@ class Edge:
             t_over_2m = self._spacing / (cfg.query_size_m - cfg.voxel_size_m)
             grids = boundary.blend(geo.unpack_keys(m.dense_keys[grids_idx]), m.table_keys, m.table_slots, m.dense,
                                    m.has_raw, m.raw_ext, self._n, e, t_over_2m)
-        flat, codes = ev_update if ev_update is not None else (None, None)
-        staged = m.stage(flat, codes, cfg.evidence_hit_logodds, grids_idx if grids is not None else None, grids)
+        staged = m.stage(ev_update, cfg.evidence_hit_logodds, grids_idx if grids is not None else None, grids)
         self._tick("blend_summary", t0)
         t0 = time.perf_counter()
         with self._query_lock:
@@ -610,13 +628,7 @@ def _check_points(name: str, points) -> np.ndarray:
 
 
 def _check_transform(name: str, T) -> np.ndarray:
-    T = np.asarray(T, np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
-    return np.ascontiguousarray(T)
+    return np.ascontiguousarray(rigid_transform(T, name))
 
 
 def _checked_radius(radius) -> float:

@@ -53,6 +53,28 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out.astype(points.dtype, copy=False)
 
 
+RIGID_TOL = 5e-3  # largest |R R^T - I| entry a rigid transform may have (real pose files: up to 4e-4 seen)
+
+
+def rigid_transform(T, name: str = "transform", tol: float = RIGID_TOL) -> np.ndarray:
+    """T as a float64 [4,4] rigid transform: finite, last row 0 0 0 1, a rotation part within tol of
+    orthonormal with det +1, which is replaced by the nearest rotation (SVD; rounding in text files and
+    float32 sources). ValueError naming `name` and the size of the error otherwise."""
+    T = np.array(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise ValueError(f"{name} must be a rigid transform: its last row is {T[3].tolist()}, not 0 0 0 1")
+    R = T[:3, :3]
+    err = float(np.abs(R @ R.T - np.eye(3)).max())
+    if err > tol or np.linalg.det(R) <= 0:
+        raise ValueError(f"{name} must be a rigid transform: its rotation is off orthonormal by {err:.2g} "
+                         f"(at most {tol:g} is accepted) and has determinant {np.linalg.det(R):.3g}")
+    U, _, Vt = np.linalg.svd(R)
+    T[:3, :3] = U @ Vt
+    return T
+
+
 def invert_transform(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform."""
     R = T[:3, :3]

@@ -17,7 +17,7 @@ init, growth, compaction and snapshots):
   indexed [kx,ky,kz] (fixed point 1/1024, rounded up towards occupied: error < 1e-3);
 - per evidence entry (every voxel that held a return or was encoded): ``evidence`` int8 [n,n,n],
   the node's clamped log-odds from this sensor's rays (EV_UNSEEN: no ray reached it), and the
-  writer's per-frame scratch ``ev_scratch`` uint8 [n,n,n] (all zero between frames).
+  writer's per-frame scratch ``ev_scratch`` uint8 [n,n,n] and ``ev_touched`` uint8 (zero between frames).
 
 Evidence (OctoMap-style, one update per node and frame, a hit winning over a miss): a node holding
 any return of the frame is a hit, L = max(L, 0) + hit_logodds (so a return always makes its node
@@ -27,8 +27,9 @@ ray's return, where the node only becomes seen (L = 0 if it was unseen). L is cl
 
 What queries read (queries.py), per node of voxel s:
 - s absent -> UNKNOWN; qstate FREE (crossed by rays, no return, never encoded) -> FREE;
-- with evidence: L unseen -> UNKNOWN; L > 0 -> OCCUPIED; else the decoded net decides where the
-  voxel is decoded (P_occ >= tau_occ -> OCCUPIED, else FREE) and evidence alone (FREE) where not;
+- with evidence: L unseen -> UNKNOWN; L > 0 -> OCCUPIED; L <= -k with k =
+  EdgeConfig.evidence_clears_net_misses > 0 -> FREE; else the decoded net decides where the voxel is
+  decoded (P_occ >= tau_occ -> OCCUPIED, else FREE) and evidence alone (FREE) where not;
 - without evidence (EdgeConfig.measured_nodes_occupied false): the net where decoded, else UNKNOWN.
 
 Threading: one writer (Edge holds its integrate lock) mutates latents and the scratch freely; what
@@ -43,6 +44,7 @@ import numpy as np
 from numba import njit
 
 from nbx_edge.cell_pooling import GRID as ENCODER_GRID  # encoder cells per crop axis
+from nbx_edge.config import EVIDENCE_FLOOR_MISSES
 from nbx_edge.geometry import pack_key
 
 LATENT_SHAPE = (128, 6, 6, 6)
@@ -54,7 +56,7 @@ VOXEL_FREE = np.uint8(1)
 VOXEL_DECODED = np.uint8(2)
 
 EV_UNSEEN = np.int8(-128)  # no ray reached the node
-EV_MIN = -4                # log-odds floor (units of one miss)
+EV_MIN = -EVIDENCE_FLOOR_MISSES  # log-odds floor, in misses
 CODE_SEEN, CODE_MISS, CODE_HIT = np.uint8(1), np.uint8(2), np.uint8(3)  # a node's update in one frame
 CULL_OCCUPIED = np.int16(32767)  # block_max value of a node the evidence keeps from being free
 CULL_FREE = np.int16(-32768)     # ... of a node only evidence speaks for, and says free
@@ -133,11 +135,12 @@ def quantized_threshold(logit_tau: float) -> int:
 
 
 @njit(cache=True, nogil=True)
-def cull_summary(evidence, has_evidence, logits, has_logits, nb):
+def cull_summary(evidence, has_evidence, logits, has_logits, nb, clear):
     """Per-voxel cull maxima (block_max [B,nb,nb,nb], voxel_max [B], int16) of B voxels: evidence
     [B,n,n,n] int8 (read where has_evidence [B]), decoded logits [B,n,n,n] int16 (where has_logits
-    [B]). A node's value is CULL_OCCUPIED where its evidence is unseen or positive, else its logit,
-    else (evidence alone, free) CULL_FREE; a voxel with neither gives CULL_OCCUPIED everywhere."""
+    [B]). A node's value is CULL_OCCUPIED where its evidence is unseen or positive, CULL_FREE where it
+    is at most clear (misses override the net), else its logit, else (evidence alone, free)
+    CULL_FREE; a voxel with neither gives CULL_OCCUPIED everywhere."""
     B, n = evidence.shape[0], evidence.shape[1]
     bm = np.full((B, nb, nb, nb), CULL_FREE)
     vm = np.full(B, CULL_FREE)
@@ -145,8 +148,11 @@ def cull_summary(evidence, has_evidence, logits, has_logits, nb):
         for x in range(n):
             for y in range(n):
                 for z in range(n):
-                    if has_evidence[b] and (evidence[b, x, y, z] == EV_UNSEEN or evidence[b, x, y, z] > 0):
+                    L = evidence[b, x, y, z]
+                    if has_evidence[b] and (L == EV_UNSEEN or L > 0):
                         v = CULL_OCCUPIED
+                    elif has_evidence[b] and L <= clear:
+                        v = CULL_FREE
                     elif has_logits[b]:
                         v = logits[b, x, y, z]
                     elif has_evidence[b]:
@@ -162,40 +168,48 @@ def cull_summary(evidence, has_evidence, logits, has_logits, nb):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark(flat_scratch, out, m, f, code):
-    """Raise node f's code for this frame; append f to out[:m] on its first mark. Returns (out, m)."""
-    c = flat_scratch[f]
-    if c == 0:
+def _touch(touched, out, m, e):
+    """Flag evidence entry e as touched this frame, appending it to out[:m] the first time; (out, m)."""
+    if touched[e] == 0:
+        touched[e] = 1
         if m == out.shape[0]:
-            bigger = np.empty(2 * m, np.int64)
-            bigger[:m] = out
-            out = bigger
-        out[m] = f
+            out = np.concatenate((out, np.empty(m, np.int64)))
+        out[m] = e
         m += 1
-    if code > c:
-        flat_scratch[f] = code
     return out, m
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _axis_setup(su, eu):
+    """One axis of a DDA from su to eu (cell units): (start cell, step, first crossing t, t per cell, end cell)."""
+    c = np.int64(np.floor(su))
+    d = eu - su
+    if d > 0:
+        return c, np.int64(1), (c + 1 - su) / d, 1.0 / d, np.int64(np.floor(eu))
+    if d < 0:
+        return c, np.int64(-1), (su - c) / (-d), -1.0 / d, np.int64(np.floor(eu))
+    return c, np.int64(0), np.inf, np.inf, np.int64(np.floor(eu))
+
+
 @njit(cache=True, nogil=True)
-def frame_evidence(returns, rays, sensor, origin, spacing, n, table_keys, table_slots, ev, scratch, margin_m,
-                   max_nodes_per_ray):
-    """One frame's node updates in voxels with evidence storage: (flat [K] int64, code [K] uint8),
-    flat = e n^3 + (kx n + ky) n + kz for evidence entry e, each node once, ascending.
+def frame_evidence(returns, rays, sensor, origin, spacing, n, table_keys, table_slots, ev, scratch, touched,
+                   margin_m, max_nodes_per_ray):
+    """One frame's node codes, written into the writer's scratch [E,n,n,n] uint8 (zero before), in
+    voxels with evidence storage; returns the evidence entries it touched [T] int64, ascending (their
+    flags in touched [E] uint8, zero before, are set: evidence_rows clears both).
 
     Hits: the node nearest to each return, returns [N,3] (network frame, every valid pixel). Misses:
     the nodes whose cells the segment sensor [3] -> rays[i] ([M,3], the sampled points) crosses
-    before its end node (3-D DDA over the node cells, at most max_nodes_per_ray), a miss where the
-    ray leaves the cell more than margin_m before its end, else seen. A node takes its highest code
-    of the frame (hit > miss > seen). scratch [E,n,n,n] uint8 must be zero; it is zero again on return.
-    A product with 1/t (not the queries' division) may round a return within an ulp of a node
-    midpoint to the other node: both are within t sqrt(3)/2 of it, which is all is_free needs."""
+    before its end node (3-D DDA over the node cells, at most max_nodes_per_ray steps; through a voxel
+    without evidence in one step), a miss where the ray leaves the cell more than margin_m before its
+    end, else seen. A node keeps its highest code
+    of the frame (hit > miss > seen). A product with 1/t (not the queries' division) may round a
+    return within an ulp of a node midpoint to the other node: both are within t sqrt(3)/2 of it,
+    which is all is_free needs."""
     inv = 1.0 / spacing
-    n3 = n * n * n
-    flat_s = scratch.reshape(-1)
-    out = np.empty(max(1024, returns.shape[0] // 4), np.int64)
+    out = np.empty(64, np.int64)
     m = 0
-    last_key = np.int64(-1)
+    lv0 = lv1 = lv2 = np.int64(-(1 << 40))
     e = -1
     p0 = p1 = p2 = np.int64(-(1 << 62))
     for i in range(returns.shape[0]):
@@ -206,90 +220,209 @@ def frame_evidence(returns, rays, sensor, origin, spacing, n, table_keys, table_
             continue
         p0, p1, p2 = g0, g1, g2
         v0, v1, v2 = g0 // n, g1 // n, g2 // n
-        key = pack_key(v0, v1, v2)
-        if key != last_key:  # ... and a voxel
-            s = hash_lookup(table_keys, table_slots, key)
+        if v0 != lv0 or v1 != lv1 or v2 != lv2:  # ... and a voxel
+            s = hash_lookup(table_keys, table_slots, pack_key(v0, v1, v2))
             e = ev[s] if s >= 0 else -1
-            last_key = key
-        if e >= 0:
-            out, m = _mark(flat_s, out, m, ((np.int64(e) * n + (g0 - v0 * n)) * n + (g1 - v1 * n)) * n
-                           + (g2 - v2 * n), CODE_HIT)
-    su = np.empty(3)
-    cur = np.empty(3, np.int64)
-    end = np.empty(3, np.int64)
-    step = np.empty(3, np.int64)
-    tmax = np.empty(3)
-    tdelta = np.empty(3)
-    for a in range(3):
-        su[a] = (sensor[a] - origin[a]) * inv + 0.5  # node cell g covers [g, g + 1) in these units
-    for i in range(rays.shape[0]):
-        length2 = 0.0
-        for a in range(3):
-            eu = (np.float64(rays[i, a]) - origin[a]) * inv + 0.5
-            d = eu - su[a]
-            length2 += d * d
-            cur[a] = np.int64(np.floor(su[a]))
-            end[a] = np.int64(np.floor(eu))
-            if d > 0:
-                step[a], tdelta[a], tmax[a] = 1, 1.0 / d, (cur[a] + 1 - su[a]) / d
-            elif d < 0:
-                step[a], tdelta[a], tmax[a] = -1, -1.0 / d, (su[a] - cur[a]) / (-d)
-            else:
-                step[a], tdelta[a], tmax[a] = 0, np.inf, np.inf
-        t_stop = 1.0 - margin_m * inv / max(np.sqrt(length2), 1e-12)  # ray parameter where the margin starts
-        for _ in range(max_nodes_per_ray):
-            if cur[0] == end[0] and cur[1] == end[1] and cur[2] == end[2]:
-                break
-            a = 0
-            if tmax[1] < tmax[a]:
-                a = 1
-            if tmax[2] < tmax[a]:
-                a = 2
-            v0, v1, v2 = cur[0] // n, cur[1] // n, cur[2] // n
-            key = pack_key(v0, v1, v2)
-            if key != last_key:
-                s = hash_lookup(table_keys, table_slots, key)
-                e = ev[s] if s >= 0 else -1
-                last_key = key
+            lv0, lv1, lv2 = v0, v1, v2
             if e >= 0:
-                out, m = _mark(flat_s, out, m, ((np.int64(e) * n + (cur[0] - v0 * n)) * n + (cur[1] - v1 * n)) * n
-                               + (cur[2] - v2 * n), CODE_MISS if tmax[a] <= t_stop else CODE_SEEN)
-            if tmax[a] > 1.0:
+                out, m = _touch(touched, out, m, e)
+        if e >= 0:
+            scratch[e, g0 - v0 * n, g1 - v1 * n, g2 - v2 * n] = CODE_HIT
+    s0 = (sensor[0] - origin[0]) * inv + 0.5  # node cell g covers [g, g + 1) in these units
+    s1 = (sensor[1] - origin[1]) * inv + 0.5
+    s2 = (sensor[2] - origin[2]) * inv + 0.5
+    for i in range(rays.shape[0]):
+        # per axis: storage voxel vox (floor(cell / n)), cell within it loc, step, next crossing tmax, tdelta
+        x0, st0, tm0, td0, x0end = _axis_setup(s0, (np.float64(rays[i, 0]) - origin[0]) * inv + 0.5)
+        x1, st1, tm1, td1, x1end = _axis_setup(s1, (np.float64(rays[i, 1]) - origin[1]) * inv + 0.5)
+        x2, st2, tm2, td2, x2end = _axis_setup(s2, (np.float64(rays[i, 2]) - origin[2]) * inv + 0.5)
+        vx0, vx1, vx2 = x0 // n, x1 // n, x2 // n
+        l0, l1, l2 = x0 - vx0 * n, x1 - vx1 * n, x2 - vx2 * n
+        ev0, ev1, ev2 = x0end // n, x1end // n, x2end // n
+        length = np.sqrt((rays[i, 0] - sensor[0]) ** 2 + (rays[i, 1] - sensor[1]) ** 2
+                         + (rays[i, 2] - sensor[2]) ** 2) * inv
+        t_stop = 1.0 - margin_m * inv / max(length, 1e-12)  # ray parameter where the margin starts
+        new_voxel = True
+        e = -1
+        for _ in range(max_nodes_per_ray):
+            if new_voxel:
+                sl = hash_lookup(table_keys, table_slots, pack_key(vx0, vx1, vx2))
+                e = ev[sl] if sl >= 0 else -1
+                if e >= 0:
+                    out, m = _touch(touched, out, m, e)
+                new_voxel = False
+            if e < 0:
+                # no evidence here: jump to the first cell of the next voxel along the ray
+                if vx0 == ev0 and vx1 == ev1 and vx2 == ev2:
+                    break
+                r0 = (n - 1 - l0 if st0 > 0 else l0) if st0 != 0 else 0
+                r1 = (n - 1 - l1 if st1 > 0 else l1) if st1 != 0 else 0
+                r2 = (n - 1 - l2 if st2 > 0 else l2) if st2 != 0 else 0
+                t0 = tm0 + r0 * td0 if st0 != 0 else np.inf
+                t1 = tm1 + r1 * td1 if st1 != 0 else np.inf
+                t2 = tm2 + r2 * td2 if st2 != 0 else np.inf
+                t_out = min(t0, t1, t2)
+                if t_out > 1.0:
+                    break
+                a_out = 0 if t0 == t_out else (1 if t1 == t_out else 2)
+                if a_out != 0 and st0 != 0 and tm0 < t_out:
+                    k = min(np.int64((t_out - tm0) / td0) + 1, r0)  # crossings of this axis before t_out
+                    l0 += k * st0
+                    tm0 += k * td0
+                if a_out != 1 and st1 != 0 and tm1 < t_out:
+                    k = min(np.int64((t_out - tm1) / td1) + 1, r1)
+                    l1 += k * st1
+                    tm1 += k * td1
+                if a_out != 2 and st2 != 0 and tm2 < t_out:
+                    k = min(np.int64((t_out - tm2) / td2) + 1, r2)
+                    l2 += k * st2
+                    tm2 += k * td2
+                if a_out == 0:
+                    tm0 += (r0 + 1) * td0
+                    vx0 += st0
+                    l0 = 0 if st0 > 0 else n - 1
+                elif a_out == 1:
+                    tm1 += (r1 + 1) * td1
+                    vx1 += st1
+                    l1 = 0 if st1 > 0 else n - 1
+                else:
+                    tm2 += (r2 + 1) * td2
+                    vx2 += st2
+                    l2 = 0 if st2 > 0 else n - 1
+                new_voxel = True
+                continue
+            if vx0 * n + l0 == x0end and vx1 * n + l1 == x1end and vx2 * n + l2 == x2end:
+                break  # the end node: the return's, a hit
+            t_exit = min(tm0, tm1, tm2)
+            code = CODE_MISS if t_exit <= t_stop else CODE_SEEN
+            if scratch[e, l0, l1, l2] < code:
+                scratch[e, l0, l1, l2] = code
+            if t_exit > 1.0:
                 break
-            cur[a] += step[a]
-            tmax[a] += tdelta[a]
-    flat = np.sort(out[:m])
-    codes = np.empty(m, np.uint8)
-    for k in range(m):
-        codes[k] = flat_s[flat[k]]
-        flat_s[flat[k]] = 0
-    return flat, codes
+            if tm0 == t_exit:
+                tm0 += td0
+                l0 += st0
+                if l0 == n or l0 < 0:
+                    vx0 += st0
+                    l0 = 0 if st0 > 0 else n - 1
+                    new_voxel = True
+            elif tm1 == t_exit:
+                tm1 += td1
+                l1 += st1
+                if l1 == n or l1 < 0:
+                    vx1 += st1
+                    l1 = 0 if st1 > 0 else n - 1
+                    new_voxel = True
+            else:
+                tm2 += td2
+                l2 += st2
+                if l2 == n or l2 < 0:
+                    vx2 += st2
+                    l2 = 0 if st2 > 0 else n - 1
+                    new_voxel = True
+    return np.sort(out[:m])
 
 
 @njit(cache=True, nogil=True)
-def updated_evidence(values, codes, hit_logodds):
-    """New log-odds [K] int8 of nodes holding values [K] int8 after one frame's codes [K] (see the
-    module docstring)."""
-    out = np.empty(values.shape[0], np.int8)
+def projective_evidence(depth, units_per_m, fx, fy, cx, cy, T_cam_net, depth_min, depth_max, origin, spacing, n,
+                        ev_keys, n_ev, scratch, touched, margin_m):
+    """A depth frame's misses by projection, as a TSDF integrates free space: every node of the first
+    n_ev evidence entries (voxels ev_keys) whose centre projects onto a pixel with a valid depth z_pix
+    (depth [H,W] uint16 / units_per_m or float metres, pinhole fx fy cx cy, T_cam_net [4,4] network ->
+    camera optical) at depth z is a miss where z < z_pix - margin_m and seen where z < z_pix - t / 2
+    (t the node spacing). Codes are raised in scratch as frame_evidence's; returns the entries it
+    touched [T] (flags set in touched). Every pixel speaks, not only the sampled rays."""
+    H, W = depth.shape
+    out = np.empty(64, np.int64)
+    m = 0
+    scale = np.float32(units_per_m)
+    half_t = 0.5 * spacing
+    rho = spacing * n * 0.8660254037844386  # half-diagonal of a voxel's node box
+    # frustum side planes through the optical centre (unit normals, pointing out)
+    nr = np.array([fx, 0.0, -(W - 0.5 - cx)])
+    nl = np.array([-fx, 0.0, -(cx + 0.5)])
+    nt = np.array([0.0, -fy, -(cy + 0.5)])
+    nbt = np.array([0.0, fy, -(H - 0.5 - cy)])
+    planes = np.empty((4, 3))
+    for k, v in enumerate((nr, nl, nt, nbt)):
+        planes[k] = v / np.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+    for e in range(n_ev):
+        key = ev_keys[e]
+        ijk0 = ((key >> 42) & 0x1FFFFF) - (1 << 20)
+        ijk1 = ((key >> 21) & 0x1FFFFF) - (1 << 20)
+        ijk2 = (key & 0x1FFFFF) - (1 << 20)
+        # node (0,0,0) of the voxel and the voxel's node-box centre, camera frame
+        b0 = origin[0] + ijk0 * n * spacing
+        b1 = origin[1] + ijk1 * n * spacing
+        b2 = origin[2] + ijk2 * n * spacing
+        hc = 0.5 * (n - 1) * spacing
+        c = np.empty(3)
+        p0 = np.empty(3)
+        for a in range(3):
+            c[a] = T_cam_net[a, 0] * (b0 + hc) + T_cam_net[a, 1] * (b1 + hc) + T_cam_net[a, 2] * (b2 + hc) + T_cam_net[a, 3]
+            p0[a] = T_cam_net[a, 0] * b0 + T_cam_net[a, 1] * b1 + T_cam_net[a, 2] * b2 + T_cam_net[a, 3]
+        if c[2] + rho <= depth_min or c[2] - rho >= depth_max:
+            continue
+        outside = False
+        for k in range(4):
+            if planes[k, 0] * c[0] + planes[k, 1] * c[1] + planes[k, 2] * c[2] > rho:
+                outside = True
+        if outside:
+            continue
+        if touched[e] == 0:
+            touched[e] = 1
+            if m == out.shape[0]:
+                out = np.concatenate((out, np.empty(m, np.int64)))
+            out[m] = e
+            m += 1
+        for x in range(n):
+            for y in range(n):
+                qx = p0[0] + spacing * (T_cam_net[0, 0] * x + T_cam_net[0, 1] * y)
+                qy = p0[1] + spacing * (T_cam_net[1, 0] * x + T_cam_net[1, 1] * y)
+                qz = p0[2] + spacing * (T_cam_net[2, 0] * x + T_cam_net[2, 1] * y)
+                for z in range(n):
+                    px = qx + spacing * T_cam_net[0, 2] * z
+                    py = qy + spacing * T_cam_net[1, 2] * z
+                    pz = qz + spacing * T_cam_net[2, 2] * z
+                    if pz <= 1e-6:
+                        continue
+                    u = np.int64(np.floor(fx * px / pz + cx + 0.5))
+                    v = np.int64(np.floor(fy * py / pz + cy + 0.5))
+                    if u < 0 or u >= W or v < 0 or v >= H:
+                        continue
+                    zp = np.float64(np.float32(depth[v, u]) / scale)
+                    if not (zp > depth_min and zp < depth_max) or pz >= zp - half_t:
+                        continue
+                    code = CODE_MISS if pz < zp - margin_m else CODE_SEEN
+                    if scratch[e, x, y, z] < code:
+                        scratch[e, x, y, z] = code
+    return np.sort(out[:m])
+
+
+@njit(cache=True, nogil=True)
+def evidence_rows(evidence, scratch, touched, entries, hit_logodds):
+    """New evidence [T,n,n,n] int8 of entries [T] after the frame's codes in scratch (see the module
+    docstring); clears those scratch rows and touched flags."""
+    n = evidence.shape[1]
     top = 3 * hit_logodds
-    for k in range(values.shape[0]):
-        L = np.int64(values[k])
-        c = codes[k]
-        if c == CODE_HIT:
-            L = min(max(L, 0) + hit_logodds, top)
-        elif c == CODE_MISS:
-            L = -1 if L == EV_UNSEEN else max(L - 1, EV_MIN)  # an unseen node starts at 0
-        elif L == EV_UNSEEN:
-            L = 0
-        out[k] = np.int8(L)
+    out = np.empty((entries.shape[0], n, n, n), np.int8)
+    for t in range(entries.shape[0]):
+        e = entries[t]
+        touched[e] = 0
+        for x in range(n):
+            for y in range(n):
+                for z in range(n):
+                    L = np.int64(evidence[e, x, y, z])
+                    c = scratch[e, x, y, z]
+                    if c == CODE_HIT:
+                        L = min(max(L, 0) + hit_logodds, top)  # an unseen node counts as 0
+                    elif c == CODE_MISS:
+                        L = -1 if L == EV_UNSEEN else max(L - 1, EV_MIN)
+                    elif c == CODE_SEEN and L == EV_UNSEEN:
+                        L = 0
+                    out[t, x, y, z] = np.int8(L)
+                    scratch[e, x, y, z] = 0
     return out
-
-
-@njit(cache=True, nogil=True)
-def _scatter_int8(target, flat, values):
-    t = target.reshape(-1)
-    for k in range(flat.shape[0]):
-        t[flat[k]] = values[k]
 
 
 @njit(cache=True, nogil=True)
@@ -339,13 +472,16 @@ class NeuralMap:
 
     KINDS = ("slot", "dense", "evidence")  # what indexes an array: a slot, a dense entry, an evidence entry
     KEYS = {"slot": "slot_keys", "dense": "dense_keys", "evidence": "ev_keys"}  # each kind's voxel keys
-    DERIVED = ("block_max", "voxel_max", "ev_scratch")  # rebuilt, never saved
+    DERIVED = ("block_max", "voxel_max", "ev_scratch", "ev_touched")  # rebuilt, never saved
 
     def __init__(self, queries_per_axis: int = 25, capacity: int = 1024, dense_capacity: int = 64,
-                 band_nodes: int = -1, evidence_capacity: int = 64):
+                 band_nodes: int = -1, evidence_capacity: int = 64, clears_net_misses: int = 0):
         """band_nodes >= 0: keep each voxel's raw decoded grid extended by band_nodes (+1 above) for
-        boundary interpolation (``raw_ext`` [D, n + 2 e + 1]^3 int16, writer side only)."""
+        boundary interpolation (``raw_ext`` [D, n + 2 e + 1]^3 int16, writer side only).
+        clears_net_misses k > 0: a node whose evidence is at most -k reads free whatever the net decodes."""
         self.n = int(queries_per_axis)
+        self.clears_net_misses = int(clears_net_misses)
+        self.ev_clear = np.array([-k if (k := self.clears_net_misses) > 0 else EV_UNSEEN], np.int8)
         self.band_nodes = int(band_nodes)
         self.nb = -(-self.n // BLOCK)
         self.n_slots = self.n_dense = self.n_ev = 0
@@ -368,7 +504,7 @@ class NeuralMap:
             "dirty": ("dense", np.bool_, (), False), "logits": ("dense", np.int16, (n, n, n), 0),
             "raw_ext": ("dense", np.int16, (m, m, m), 0), "has_raw": ("dense", np.bool_, (), False),
             "ev_keys": ("evidence", np.int64, (), 0), "evidence": ("evidence", np.int8, (n, n, n), EV_UNSEEN),
-            "ev_scratch": ("evidence", np.uint8, (n, n, n), 0),
+            "ev_scratch": ("evidence", np.uint8, (n, n, n), 0), "ev_touched": ("evidence", np.uint8, (), 0),
         }
 
     def _used(self, kind: str) -> int:
@@ -382,7 +518,7 @@ class NeuralMap:
     def query_arrays(self) -> tuple:
         """The arrays queries read, as one tuple (take it under the query lock)."""
         return (self.table_keys, self.table_slots, self.qstate, self.dense, self.ev, self.logits, self.evidence,
-                self.block_max, self.voxel_max)
+                self.block_max, self.voxel_max, self.ev_clear)
 
     # --- allocation (caller holds the query lock) -----------------------------------------------
     def allocate(self, keys: np.ndarray) -> np.ndarray:
@@ -452,33 +588,28 @@ class NeuralMap:
         """latent_sum / weight_sum [B,128,6,6,6] float32 (the plain latent_sum / count when every weight was 1)."""
         return self.latent_sum[dense_idx] / self.weight_sum[dense_idx][:, None]
 
-    def stage(self, ev_flat=None, ev_codes=None, hit_logodds: int = 2, grids_idx=None, grids=None) -> dict:
-        """Writer side, outside the query lock: one frame's new evidence values (frame_evidence's
-        flat, codes), new decoded grids [G,n,n,n] of dense entries grids_idx [G], and the cull
-        summaries of every slot they change. Returns what ``publish`` writes."""
-        n3 = self.n ** 3
-        flat = np.empty(0, np.int64) if ev_flat is None else ev_flat
-        values = updated_evidence(self.evidence.reshape(-1)[flat], ev_codes, hit_logodds) if flat.size else \
-            np.empty(0, np.int8)
+    def stage(self, ev_entries=None, hit_logodds: int = 2, grids_idx=None, grids=None) -> dict:
+        """Writer side, outside the query lock: the new evidence of the entries ev_entries [T] that
+        frame_evidence touched (its codes in ev_scratch, cleared here), new decoded grids [G,n,n,n] of
+        dense entries grids_idx [G], and the culls of every slot they change. Returns what publish writes."""
+        ents = np.empty(0, np.int64) if ev_entries is None else np.asarray(ev_entries, np.int64)
+        rows = evidence_rows(self.evidence, self.ev_scratch, self.ev_touched, ents, hit_logodds)
         gidx = np.empty(0, np.int64) if grids_idx is None else np.asarray(grids_idx, np.int64)
-        e_touched = np.unique(flat // n3)
-        slots = np.union1d(self.slots_of(self.ev_keys[e_touched]), self.slots_of(self.dense_keys[gidx]))
+        g_slots = self.slots_of(self.dense_keys[gidx])
+        slots = np.union1d(self.slots_of(self.ev_keys[ents]), g_slots)
         e, d = self.ev[slots].astype(np.int64), self.dense[slots].astype(np.int64)
-        evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.full((len(slots), self.n, self.n, self.n),
-                                                                          EV_UNSEEN, np.int8)
-        if flat.size:  # the frame's new values, in the rows of their evidence entries
-            row = np.full(self.n_ev, -1, np.int64)
-            row[e[e >= 0]] = np.flatnonzero(e >= 0)
-            evid.reshape(len(slots), -1)[row[flat // n3], flat % n3] = values
-        lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros((len(slots), self.n, self.n, self.n),
-                                                                          np.int16)
+        shape = (len(slots), self.n, self.n, self.n)
+        evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.full(shape, EV_UNSEEN, np.int8)
+        if ents.size:
+            evid[np.searchsorted(slots, self.slots_of(self.ev_keys[ents]))] = rows
+        lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros(shape, np.int16)
         has_logits = self.qstate[slots] == VOXEL_DECODED
         if gidx.size:
-            where = np.searchsorted(slots, self.slots_of(self.dense_keys[gidx]))
+            where = np.searchsorted(slots, g_slots)
             lg[where] = grids
             has_logits[where] = True
-        bm, vm = cull_summary(evid, e >= 0, lg, has_logits, self.nb)
-        return {"ev_flat": flat, "ev_values": values, "grids_idx": gidx, "grids": grids, "slots": slots,
+        bm, vm = cull_summary(evid, e >= 0, lg, has_logits, self.nb, self.ev_clear[0])
+        return {"ev_entries": ents, "ev_rows": rows, "grids_idx": gidx, "grids": grids, "slots": slots,
                 "block_max": bm, "voxel_max": vm}
 
     # --- publication (caller holds the query lock) ----------------------------------------------
@@ -487,8 +618,8 @@ class NeuralMap:
         """Make one frame's effect visible: ``stage``'s evidence, grids and culls, hits, observed free
         voxels; decoded_idx: the voxels whose decode this is (dirty cleared; default the staged grids')."""
         if staged is not None:
-            if staged["ev_flat"].size:
-                _scatter_int8(self.evidence, staged["ev_flat"], staged["ev_values"])
+            if staged["ev_entries"].size:
+                self.evidence[staged["ev_entries"]] = staged["ev_rows"]
             g = staged["grids_idx"]
             if g.size:
                 self.logits[g] = staged["grids"]
@@ -509,7 +640,7 @@ class NeuralMap:
         side, then swap it in under the query lock."""
         s = np.flatnonzero(keep[: self.n_slots])
         out = NeuralMap(self.n, self.slot_keys.shape[0], self.dense_keys.shape[0], self.band_nodes,
-                        self.ev_keys.shape[0])
+                        self.ev_keys.shape[0], self.clears_net_misses)
         rows = {"slot": s}
         for kind, index in (("dense", "dense"), ("evidence", "ev")):
             old = getattr(self, index)[s]
@@ -561,6 +692,7 @@ class NeuralMap:
             if name not in self.DERIVED:
                 getattr(self, name)[: used[kind]] = arrays[name]
         self.ev_scratch[: self.n_ev] = 0
+        self.ev_touched[: self.n_ev] = 0
         self.refresh_culls(np.arange(self.n_slots))
 
     def refresh_culls(self, slots: np.ndarray) -> None:
@@ -571,8 +703,8 @@ class NeuralMap:
                                                                                np.int8)
             lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros((len(slots), self.n, self.n, self.n),
                                                                               np.int16)
-            self.block_max[slots], self.voxel_max[slots] = cull_summary(evid, e >= 0, lg,
-                                                                        self.qstate[slots] == VOXEL_DECODED, self.nb)
+            self.block_max[slots], self.voxel_max[slots] = cull_summary(
+                evid, e >= 0, lg, self.qstate[slots] == VOXEL_DECODED, self.nb, self.ev_clear[0])
 
     # --- introspection --------------------------------------------------------------------------
     def state_counts(self) -> dict:

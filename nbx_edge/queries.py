@@ -35,7 +35,7 @@ STATE_NAMES = {0: "unknown", 1: "free", 2: "occupied"}
 def _local_state(maps, s, x, y, z, thr_q):
     """(state, logit) of local node (x, y, z) of slot s >= 0; logit: the net's (NaN where the voxel is
     not decoded, -inf in a free voxel). The rules are neural_map's module docstring."""
-    table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max = maps
+    table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max, ev_clear = maps
     q = qstate[s]
     if q == VOXEL_FREE:
         return FREE, -np.inf
@@ -49,7 +49,7 @@ def _local_state(maps, s, x, y, z, thr_q):
             return UNKNOWN, lg
         if L > 0:
             return OCCUPIED, lg
-        if not decoded:
+        if not decoded or L <= ev_clear[0]:
             return FREE, lg
     elif not decoded:
         return UNKNOWN, lg
@@ -202,7 +202,7 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
         hi = max(a[k], b[k]) + R
         gmin[k] = np.int64(np.ceil((lo - origin[k]) / spacing))
         gmax[k] = np.int64(np.floor((hi - origin[k]) / spacing))
-    table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max = maps
+    table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max, ev_clear = maps
     blo = np.empty(3, np.float64)
     bhi = np.empty(3, np.float64)
     vox_lo = np.empty(3, np.int64)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from nbx_edge.config import ConfigError, EdgeConfig
-from nbx_edge.frames import R_BODY_CAM_FORWARD, R_ENU_NED, make_transform
+from nbx_edge.frames import R_BODY_CAM_FORWARD, R_ENU_NED, make_transform, rigid_transform
 from nbx_edge.intrinsics import PRESETS, Intrinsics
 from nbx_edge.mavlink.link import MavlinkConfig
 from nbx_edge.mavlink.obstacle import ObstacleConfig
@@ -77,11 +77,10 @@ class CameraConfig:
     def get_T_body_cam(self) -> np.ndarray:
         """[4,4] body FRD <- camera optical."""
         if self.T_body_cam is not None:
-            T = np.asarray(self.T_body_cam, dtype=np.float64)
-            R = T[:3, :3] if T.shape == (4, 4) else None
-            if R is None or not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
-                raise ConfigError("camera.T_body_cam must be a rigid 4x4 transform")
-            return T
+            try:
+                return rigid_transform(self.T_body_cam, "camera.T_body_cam")
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
         if self.mount not in MOUNTS:
             raise ConfigError(f"camera.mount must be one of {sorted(MOUNTS)}, got {self.mount!r}")
         if len(self.mount_rpy_deg) != 3 or len(self.mount_translation_m) != 3:

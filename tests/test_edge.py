@@ -273,6 +273,24 @@ def test_rays_clear_a_stray_return_and_unseen_stays_unknown(nets):
     assert st.tolist() == [OCCUPIED, UNKNOWN, FREE]  # the wall, behind it, in front of it
 
 
+def test_depth_frames_clear_what_moved_and_keep_the_unseen_unknown(nets):
+    """Depth frames give misses by projection (every pixel): an object seen in one frame and gone in the
+    next two (hit_logodds 2) reads free again; the wall stays occupied, the space behind it unknown."""
+    from nbx_edge.intrinsics import PRIMESENSE
+
+    e = _points_edge(nets)
+    T = make_transform(np.eye(3), (0.5, 0.5, 0.0))  # camera optical = map = network axes, looking along +z
+    wall = np.full((480, 640), 2500, np.uint16)
+    with_object = wall.copy()
+    with_object[200:280, 280:360] = 1500              # a 0.23 m object at 1.5 m
+    obj = np.array([[0.5, 0.5, 1.5]])
+    for k, depth in enumerate((with_object, wall, wall)):
+        e.integrate(depth, T, PRIMESENSE)
+        assert e.occupancy(obj)[1][0] == (OCCUPIED if k < 2 else FREE), k
+    _, st = e.occupancy(np.array([[0.5, 0.5, 2.5], [0.5, 0.5, 2.8], [0.5, 0.5, 1.0]]))
+    assert st.tolist() == [OCCUPIED, UNKNOWN, FREE]  # the wall, behind it, in front of it
+
+
 def test_pending_points_encode_a_voxel_no_frame_could(nets):
     """A voxel that receives a few points in each of many frames (below the per-frame threshold every
     time) is encoded once the points it gathered pass the threshold; without accumulation it never is."""
@@ -581,7 +599,8 @@ def test_bench_json(sim, random_models_dir, tmp_path, capsys):
     assert out["frames"] == 2 and out["scalar_equals_batch"] and out["voxels_encoded_per_frame"] > 0
     ev = out["evidence_cost_same_run"]                  # the node evidence's memory and time per frame
     assert ev["frames"] == 1 and ev["evidence_stage_ms_per_frame"] > 0 and ev["frame_ms_mean_without"] > 0
-    assert out["bytes_per_entry"]["evidence"] == 2 * 25 ** 3 + 8 and out["voxels"]["voxels_with_evidence"] > 0
+    # per node int8 log-odds and the writer's uint8 scratch; per voxel its int64 key and uint8 flag
+    assert out["bytes_per_entry"]["evidence"] == 2 * 25 ** 3 + 9 and out["voxels"]["voxels_with_evidence"] > 0
     assert out["is_free_true_segments"] > 0 and out["is_free_true_us_p99"] >= out["is_free_true_us_p50"] > 0
     m = out["machine"]                                  # figures of different CPUs are not comparable
     assert m["cpu"] and out["cpu_count"] == os.cpu_count() and set(m["isa"]) <= set(bench.ISA_FLAGS)

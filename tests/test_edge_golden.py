@@ -14,7 +14,9 @@ def golden_edge(golden, golden_models_dir):
     z = golden
     cfg = EdgeConfig(T_net_map=np.eye(4), lattice_origin_net_m=tuple(float(v) for v in z["scene_lb"]),
                      model_precision="fp32",  # golden points are already in the (y-up) network frame
-                     latent_unobserved_weight=1.0)  # the reference fuses with the plain mean
+                     latent_unobserved_weight=1.0,      # the reference fuses with the plain mean
+                     accumulate_below_threshold=False,  # ... and encodes only from a frame's own points
+                     measured_nodes_occupied=False)     # ... and its occupancy is the net's alone
     edge = Edge(cfg, models=golden_models_dir)
     encoded = []
     for K in range(3):

@@ -120,7 +120,7 @@ def test_logit_quantization_is_conservative():
     tq = quantized_threshold(thr)
     assert np.all(x[q < tq] < thr)  # "free" in the quantized domain implies free in float
     bm, vm = cull_summary(np.zeros((1, 5, 5, 5), np.int8), np.array([True]), q[:125].reshape(1, 5, 5, 5),
-                          np.array([True]), 1)
+                          np.array([True]), 1, np.int8(-128))
     assert bm[0, 0, 0, 0] == q[:125].max() == vm[0]
 
 
@@ -150,10 +150,10 @@ def test_boundary_blend_weights():
 def test_frame_evidence():
     """frame_evidence: a hit at the node nearest to each return (numpy reference), misses on the nodes a
     ray's segment crosses before its end node (checked against dense samples along each ray), seen only
-    within the margin, all in voxels with evidence storage only; each node once with its highest code,
-    the scratch zero afterwards. updated_evidence's rules; culls; compaction keeps the evidence."""
-    from nbx_edge.neural_map import (CODE_HIT, CODE_MISS, CODE_SEEN, CULL_OCCUPIED, EV_UNSEEN, frame_evidence,
-                                     updated_evidence)
+    within the margin, all in voxels with evidence storage only, each node with its highest code;
+    evidence_rows' log-odds rules, scratch and flags zero afterwards; culls; compaction keeps the evidence."""
+    from nbx_edge.neural_map import (CODE_HIT, CODE_MISS, CODE_SEEN, CULL_OCCUPIED, EV_UNSEEN, evidence_rows,
+                                     frame_evidence)
 
     n, t = 5, 0.2
     origin = np.zeros(3)
@@ -162,7 +162,6 @@ def test_frame_evidence():
     m.allocate_evidence(s[:2])  # voxel (0,1,1) is allocated without evidence
     rng = np.random.default_rng(0)
     pts = rng.uniform([0.0, 0.0, 0.9], [2.0, 2.0, 2.1], (3000, 3))
-    n3 = n ** 3
 
     def flat_of(g):
         slot = m.slots_of(G.pack_keys(g // n))
@@ -171,21 +170,27 @@ def test_frame_evidence():
         ok = (slot >= 0) & (e >= 0)
         return (((e * n + loc[:, 0]) * n + loc[:, 1]) * n + loc[:, 2])[ok], ok
 
+    def run(returns, rays, sensor, margin):
+        touched = frame_evidence(returns, rays, sensor, origin, t, n, m.table_keys, m.table_slots, m.ev,
+                                 m.ev_scratch, m.ev_touched, margin, 64)
+        codes = m.ev_scratch.reshape(-1).copy()
+        assert np.array_equal(touched, np.flatnonzero(m.ev_touched)) and set(np.unique(np.flatnonzero(codes) //
+                                                                                       n ** 3)) <= set(touched)
+        return touched, codes
+
     for p in (pts, pts.astype(np.float32)):
-        flat, codes = frame_evidence(p, np.zeros((0, 3), np.float32), origin, origin, t, n, m.table_keys,
-                                     m.table_slots, m.ev, m.ev_scratch, 0.0, 64)
+        touched, codes = run(p, np.zeros((0, 3), np.float32), origin, 0.0)
         ref, ok = flat_of(np.floor((p.astype(np.float64) - origin) / t + 0.5).astype(np.int64))
-        assert len(ref) > 50 and not ok.all() and np.array_equal(flat, np.unique(ref))
-        assert np.all(codes == CODE_HIT) and not m.ev_scratch.any()
+        assert len(ref) > 50 and not ok.all() and np.array_equal(np.flatnonzero(codes), np.unique(ref))
+        assert np.all(codes[ref] == CODE_HIT) and touched.tolist() == [0, 1]
+        evidence_rows(m.evidence, m.ev_scratch, m.ev_touched, touched, 2)
+        assert not m.ev_scratch.any() and not m.ev_touched.any()
     sensor = np.array([0.1, 0.1, 1.05])
     rays = rng.uniform([0.3, 0.0, 1.0], [1.9, 0.9, 1.9], (40, 3)).astype(np.float32)
     margin = 0.25
-    flat, codes = frame_evidence(rays[:5].astype(np.float64), rays, sensor, origin, t, n, m.table_keys, m.table_slots,
-                                 m.ev, m.ev_scratch, margin, 64)
-    assert np.array_equal(flat, np.unique(flat)) and not m.ev_scratch.any()
-    got = dict(zip(flat.tolist(), codes.tolist()))
+    touched, codes = run(rays[:5].astype(np.float64), rays, sensor, margin)
     hits, _ = flat_of(np.floor(rays[:5] / t + 0.5).astype(np.int64))
-    assert all(got[f] == CODE_HIT for f in hits)
+    assert np.all(codes[hits] == CODE_HIT)
     for r in rays[5:]:  # samples strictly inside the crossed cells: misses before the margin, seen in it
         length = np.linalg.norm(r - sensor)
         end_node = np.floor(r / t + 0.5).astype(np.int64)
@@ -193,19 +198,62 @@ def test_frame_evidence():
         for u, code in ((np.linspace(0.0, u_miss, 60) if u_miss > 0 else np.zeros(0), CODE_MISS),
                         (np.linspace(max(0.0, 1.0 - margin / length), 1.0, 40), CODE_SEEN)):
             g = np.floor((sensor + u[:, None] * (r - sensor)) / t + 0.5).astype(np.int64)
-            g = g[np.any(g != end_node, axis=1)]
-            f, _ = flat_of(g)
-            assert all(got.get(x, 0) >= code for x in f.tolist())
+            f, _ = flat_of(g[np.any(g != end_node, axis=1)])
+            assert np.all(codes[f] >= code)
     assert {CODE_MISS, CODE_SEEN} <= set(codes.tolist())
-    # log-odds: a hit is positive whatever came before, misses bring it down to EV_MIN, seen only ends unseen
-    v = np.array([EV_UNSEEN, -4, 5, 6, EV_UNSEEN, 3, -2, EV_UNSEEN, 1], np.int8)
-    c = np.array([CODE_HIT] * 4 + [CODE_MISS] * 3 + [CODE_SEEN] * 2, np.uint8)
-    assert updated_evidence(v, c, 2).tolist() == [2, 2, 6, 6, -1, 2, -3, 0, 1]
-    m.publish(m.stage(flat, codes))
-    assert np.array_equal(m.evidence.reshape(-1)[flat], updated_evidence(np.full(len(flat), EV_UNSEEN), codes, 2))
-    e_hit = np.unique(hits // n3)
-    assert np.all(m.voxel_max[s[:2]] == CULL_OCCUPIED) and np.all(m.block_max[m.slots_of(m.ev_keys[e_hit])].max() ==
-                                                                  CULL_OCCUPIED)
+    staged = m.stage(touched)
+    assert not m.ev_scratch.any() and not m.ev_touched.any()
+    m.publish(staged)
+    L = m.evidence.reshape(-1)
+    assert np.all(L[codes == CODE_HIT] == 2) and np.all(L[codes == CODE_MISS] == -1) and np.all(
+        L[codes == CODE_SEEN] == 0) and np.all(L[codes == 0] == EV_UNSEEN)
+    assert np.all(m.voxel_max[s[:2]] == CULL_OCCUPIED) and m.voxel_max[s[2]] == CULL_OCCUPIED
+    # the log-odds rules: a hit is positive whatever came before (clamped at 3x), misses go down to EV_MIN,
+    # seen only ends unseen
+    ev = np.array([EV_UNSEEN, -4, 5, 6, EV_UNSEEN, 3, -4, EV_UNSEEN, 1, 1], np.int8).reshape(1, 10, 1, 1)
+    sc = np.array([CODE_HIT] * 4 + [CODE_MISS] * 3 + [CODE_SEEN] * 2 + [0], np.uint8).reshape(1, 10, 1, 1)
+    flags = np.ones(1, np.uint8)
+    ev3 = np.full((1, 10, 10, 10), 7, np.int8)
+    sc3 = np.zeros((1, 10, 10, 10), np.uint8)
+    ev3[0, :, 0, 0], sc3[0, :, 0, 0] = ev.ravel(), sc.ravel()
+    rows = evidence_rows(ev3, sc3, flags, np.zeros(1, np.int64), 2)
+    assert rows[0, :, 0, 0].tolist() == [2, 2, 6, 6, -1, 2, -4, 0, 1, 1] and not sc3.any() and not flags.any()
+    assert np.all(rows[0, :, 1:] == 7)
     c = m.compacted(np.array([False, True, True]))
     assert c.n_ev == 1 and np.array_equal(c.evidence[c.ev[0]], m.evidence[m.ev[1]]) and c.ev[1] == -1
     assert np.array_equal(c.block_max[0], m.block_max[1])
+
+
+def test_projective_evidence():
+    """projective_evidence: each node of an evidence voxel in the view is a miss where it lies more than
+    the margin in front of the depth its centre projects onto, seen within it, nothing behind the surface,
+    beside the image, on invalid pixels or in voxels outside the frustum (numpy reference)."""
+    from nbx_edge.neural_map import CODE_MISS, CODE_SEEN, projective_evidence
+
+    n, t = 5, 0.2
+    origin = np.zeros(3)
+    m = NeuralMap(n)
+    vox = np.array([[0, 0, 1], [0, 0, 2], [-1, 0, 1], [0, -1, 2], [9, 0, 1], [0, 0, -3]])
+    m.allocate_evidence(m.allocate(G.pack_keys(vox)))
+    H, W, f, c = 30, 40, 30.0, (19.5, 14.5)
+    depth = np.full((H, W), 2100, np.uint16)  # a wall at z = 2.1 m (camera = network frame)
+    depth[:, :5] = 0                          # invalid pixels
+    depth[20:, :] = 1300                      # a nearer step
+    margin = 0.35
+    touched = projective_evidence(depth, 1000.0, f, f, c[0], c[1], np.eye(4), 0.0, 3.0, origin, t, n, m.ev_keys,
+                                  m.n_ev, m.ev_scratch, m.ev_touched, margin)
+    assert touched.tolist() == [0, 1, 2, 3]   # voxel (9,0,1) is beside the view, (0,0,-3) behind the camera
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for e in range(m.n_ev):
+        p = origin + (vox[e] * n + g) * t
+        ok = p[:, 2] > 1e-6
+        u = np.floor(f * p[:, 0] / np.where(ok, p[:, 2], 1) + c[0] + 0.5).astype(int)
+        v = np.floor(f * p[:, 1] / np.where(ok, p[:, 2], 1) + c[1] + 0.5).astype(int)
+        ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        zp = np.zeros(len(p))
+        zp[ok] = depth[v[ok], u[ok]] / 1000.0
+        ok &= (zp > 0) & (zp < 3.0) & (p[:, 2] < zp - t / 2)
+        ref = np.where(ok, np.where(p[:, 2] < zp - margin, CODE_MISS, CODE_SEEN), 0)
+        assert np.array_equal(m.ev_scratch[e].reshape(-1), ref), e
+    assert {CODE_MISS, CODE_SEEN} <= set(m.ev_scratch[0].ravel().tolist())
+    assert not m.ev_scratch[4:].any()

@@ -36,9 +36,9 @@ def world():
     s_ret = m.slots_of(G.pack_keys(np.array([(1, 1, 0)])))
     m.allocate_evidence(s_ret)
     m.evidence[m.ev[s_ret]] = 0
-    flat, codes = frame_evidence(np.array([MEASURED]), np.zeros((0, 3), np.float32), np.zeros(3), ORIGIN, T, N,
-                                 m.table_keys, m.table_slots, m.ev, m.ev_scratch, 0.0, 64)
-    m.publish(m.stage(flat, codes))
+    touched = frame_evidence(np.array([MEASURED]), np.zeros((0, 3), np.float32), np.zeros(3), ORIGIN, T, N,
+                             m.table_keys, m.table_slots, m.ev, m.ev_scratch, m.ev_touched, 0.0, 64)
+    m.publish(m.stage(touched))
     m.evidence[m.ev[s_ret[0]], :, :, 8:] = EV_UNSEEN  # nodes z 0.8-0.9 of that voxel: no ray reached them
     # voxel (2,1,0): returns below the update threshold, never encoded: evidence alone (nodes x < 0.5 seen
     # empty, one hit at (2.7, 1.5, 0.5), the rest unseen)
@@ -164,3 +164,23 @@ def test_ray_ranges(world):
     assert st[2] == Q.UNKNOWN and rng_[2] == pytest.approx(0.55)
     rng_, st = Q.ray_ranges(maps, np.array([0.5, 0.4, 0.6]), dirs[3:], 1.0, 0.05, ORIGIN, T, N, THR)
     assert st[0] == Q.FREE and rng_[0] == pytest.approx(1.0)
+
+
+def test_misses_clear_the_net_only_when_asked():
+    """evidence_clears_net_misses k: a decoded-occupied node whose evidence is <= -k reads FREE (and the
+    cull agrees with the node states); at 0 (default) the net's occupied stands whatever the misses."""
+    for k, expect in ((0, [Q.OCCUPIED, Q.OCCUPIED, Q.OCCUPIED]), (2, [Q.FREE, Q.OCCUPIED, Q.OCCUPIED])):
+        m = NeuralMap(N, clears_net_misses=k)
+        s = m.allocate(G.pack_keys(np.array([(0, 0, 0)])))
+        d = m.allocate_dense(s)
+        m.allocate_evidence(s)
+        ev = m.evidence[m.ev[s[0]]]
+        ev[:] = 0
+        ev[2, 2, 2], ev[3, 3, 3], ev[4, 4, 4] = -2, -1, 2
+        m.publish(m.stage(grids_idx=d, grids=quantize_logits(np.full((1, N, N, N), 3.0, np.float32))),
+                  observed_slots=s)
+        _, st = _occ(m, [[0.2, 0.2, 0.2], [0.3, 0.3, 0.3], [0.4, 0.4, 0.4]])
+        assert st.tolist() == expect
+        maps = m.query_arrays()
+        seg = (np.array([0.2, 0.2, 0.2]), np.array([0.2, 0.2, 0.2]))
+        assert Q.is_free_one(maps, *seg, 0.0, False, ORIGIN, T, N, THR) == (k == 2)

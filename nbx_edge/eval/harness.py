@@ -89,7 +89,7 @@ def run_eval(config: EvalConfig) -> list[dict]:
     from nbx_edge.eval.ground_truth import GroundTruthConfig, build_ground_truth
     from nbx_edge.eval.methods import LABELS, MethodOptions, get_method
     from nbx_edge.eval.noise import perturb_poses
-    from nbx_edge.eval.safety import SafetyConfig, make_segments
+    from nbx_edge.eval.safety import SafetyConfig, hidden_segments, make_segments, thin_pieces
 
     options = MethodOptions(**config.method_options)
     out = Path(config.out_dir)
@@ -109,7 +109,11 @@ def run_eval(config: EvalConfig) -> list[dict]:
     safety_cfg = SafetyConfig(n_segments=config.n_segments, radii_m=tuple(config.radii_m), seed=config.noise_seed)
     segments = make_segments(seq, gt, safety_cfg)
     clearance = {r: gt.clearance(s) for r, s in segments.items()}
-    log(f"planner segments: {config.n_segments} per radius {list(segments)}, {time.perf_counter() - t0:.1f} s")
+    probes = {"hidden": hidden_segments(seq, config.n_segments, np.random.default_rng(config.noise_seed + 2)),
+              "thin": thin_pieces(seq)}
+    log(f"planner segments: {config.n_segments} per radius {list(segments)}, {len(probes['hidden'])} in unobserved "
+        f"space, {'no' if probes['thin'] is None else len(probes['thin'][0])} thin-structure pieces, "
+        f"{time.perf_counter() - t0:.1f} s")
     meta = {"sequence": seq.name, "frames": len(seq), "ground_truth": gt.kind,
             "floor_height_m": gt.floor_height_m, "up_axis": gt.up_axis,
             "noise_axes": [a for a in "xyz" if config.noise_all_axes or "xyz".index(a) != gt.up_axis],
@@ -132,7 +136,8 @@ def run_eval(config: EvalConfig) -> list[dict]:
                        "label": f"{LABELS[name]}, tau {tau:g}" if sweep else LABELS[name],
                        "sigma_t": float(sigma), "yaw_deg": config.yaw_noise_deg,
                        "tau_occ": None if edge is None else edge.tau_occ,
-                       **_score(method, gt, segments, clearance, config), "seconds_per_frame": spf,
+                       **_score(method, gt, segments, clearance, config), **_probe_scores(method, probes),
+                       "seconds_per_frame": spf,
                        "stats": method.stats()}
                 rows.append(row)
                 report.write_results(out, meta, rows)
@@ -167,9 +172,30 @@ def _score(method, gt, segments: dict, clearance: dict, config: EvalConfig) -> d
     return row
 
 
+def _probe_scores(method, probes: dict) -> dict:
+    """hidden_free_share: the share of segments in unobserved space answered free (radius 0, unknown not
+    free); thin_blocked_share: the share of the observed thin pieces' length blocked at radius 0 by what
+    the map knows to be occupied (unknown_is_free=True). None where the method answers no planner queries
+    or the sequence has no thin-structure ground truth."""
+    from nbx_edge.eval.safety import thin_blocked_share
+
+    hidden, thin = probes["hidden"], probes["thin"]
+    if method.is_free_batch(np.zeros((1, 2, 3)), 0.0) is None:
+        return {"hidden_free_share": None, "hidden_segments": len(hidden), "thin_blocked_share": None,
+                "thin_pieces": None if thin is None else len(thin[0])}
+    free = method.is_free_batch(hidden, 0.0) if len(hidden) else np.zeros(0, bool)
+    out = {"hidden_free_share": float(np.mean(free)) if len(hidden) else None, "hidden_segments": len(hidden),
+           "thin_blocked_share": None, "thin_pieces": None}
+    if thin is not None and len(thin[0]):
+        blocked = ~method.is_free_batch(thin[0], 0.0, unknown_is_free=True)
+        out.update(thin_blocked_share=thin_blocked_share(blocked, thin[1]), thin_pieces=len(thin[0]))
+    return out
+
+
 def _summary(row: dict) -> str:
     f = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
     return (f"{row['method']:10s} sigma_T={row['sigma_t']:.3f}  acc {f(row['accuracy_m'])}  comp "
             f"{f(row['completeness_m'])}  recall {f(row['recall'])}  recall* {f(row['recall_no_floor'])}  "
             f"false-free {f(row['false_free_rate'])}  false-blocked {f(row['false_blocked_rate'])}  "
+            f"hidden free {f(row['hidden_free_share'])}  thin blocked {f(row['thin_blocked_share'])}  "
             f"{row['seconds_per_frame']:.3f} s/frame")

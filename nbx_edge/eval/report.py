@@ -90,6 +90,18 @@ def table_markdown(meta: dict, rows: list[dict]) -> str:
         cells = [f"{_fmt(by[k]['false_free_rate'])} / {_fmt(by[k]['false_blocked_rate'])}" if k in by else "n/a"
                  for k in radii]
         lines.append(f"| {r['label']} | {r['sigma_t']:.3f} | " + " | ".join(cells) + " |")
+    probed = [r for r in rows if r.get("hidden_free_share") is not None or r.get("thin_blocked_share") is not None]
+    if probed:
+        lines += ["", "## Unobserved space and thin structure (radius 0)", "",
+                  "Hidden free: share of 0.1 m segments behind measured surfaces, in space no frame saw as free, "
+                  "that the map answers free (unknown is not free; 0 is right). Thin blocked: share of the length of "
+                  "the observed simulated primitives thinner than 5 cm (10 cm pieces) that the map blocks by what "
+                  "it knows to be occupied.", "",
+                  "| method | sigma_T (m) | Hidden free | segments | Thin blocked | pieces |", "|---" * 6 + "|"]
+        for r in probed:
+            lines.append(f"| {r['label']} | {r['sigma_t']:.3f} | {_fmt(r['hidden_free_share'])} | "
+                         f"{r['hidden_segments']} | {_fmt(r['thin_blocked_share'])} | "
+                         f"{'n/a' if r['thin_pieces'] is None else r['thin_pieces']} |")
     lost = [r for r in rows if r.get("recall_loss")]
     if lost:
         lines += ["", "## Where recall is lost (shares of all GT samples; they sum to 1 - recall)", "",
