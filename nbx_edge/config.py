@@ -76,9 +76,9 @@ class EdgeConfig:
     #                                       false: the decoded net alone (never the mesh, which is the net's)
     evidence_hit_logodds: int = 2  # a return's log-odds, in misses: frames whose rays must cross a node hit
     #                                once before it reads free again (clamped at 3x this)
-    evidence_miss_margin_m: float = 0.08  # the last this many metres before a ray's return see nodes but
+    evidence_miss_margin_m: float = 0.04  # the last this many metres before a ray's return see nodes but
     #                                       clear none (depth noise, grazing rays)
-    evidence_clears_net_misses: int = 0  # k in 1..4: a node whose rays missed it in k more frames than they
+    evidence_clears_net_misses: int = 4  # k in 1..4: a node whose rays missed it in k more frames than they
     #                                      hit it reads free even where the net decodes it occupied; 0: never
     # Models.
     model_dir: str | None = None  # exported ONNX models; None: the bundled default

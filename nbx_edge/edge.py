@@ -122,10 +122,6 @@ class Edge:
             touched = nm.frame_evidence(returns, pts, np.zeros(3), self._origin, self._spacing, self._n,
                                         scratch.table_keys, scratch.table_slots, scratch.ev, scratch.ev_scratch,
                                         scratch.ev_touched, cfg.evidence_miss_margin_m, 8)
-        for depth in (np.ones((2, 2), np.uint16), np.ones((2, 2), np.float32)):
-            touched = np.union1d(touched, nm.projective_evidence(
-                depth, 1.0, 1.0, 1.0, 0.5, 0.5, np.eye(4), 0.0, 3.0, self._origin, self._spacing, self._n,
-                scratch.ev_keys, scratch.n_ev, scratch.ev_scratch, scratch.ev_touched, cfg.evidence_miss_margin_m))
         scratch.publish(scratch.stage(touched, cfg.evidence_hit_logodds), np.zeros(0, np.int64), np.zeros(0, np.int64))
         if scratch.band_nodes >= 0:                            # boundary interpolation's blending
             boundary.neighbours_to_reblend(ijk, scratch.table_keys, scratch.table_slots, scratch.dense,
@@ -178,8 +174,7 @@ class Edge:
                                                              n * i // w, n * (i + 1) // w))
             pts = returns[geo.sample_without_replacement(pix.shape[0], k, seed)].astype(np.float32)
             self._tick("sample", t0)
-            view = (depth, units, intrinsics, np.ascontiguousarray(np.linalg.inv(T_net_cam)))
-            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns, view)
+            return self._integrate_net(pts, T_net_cam[:3, 3].copy(), stamp, returns)
 
     def integrate_points(self, points_map: np.ndarray, sensor_origin: np.ndarray, stamp=None) -> dict:
         """Fuse already sampled points [N,3] (map frame) seen from sensor_origin [3] (map frame).
@@ -198,11 +193,10 @@ class Edge:
             o_net = geo.transform_points_f64(self._T_net_map, np.ascontiguousarray(origin[None]))[0]
             return self._integrate_net(pts_net, o_net, stamp)
 
-    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None, view=None) -> dict:
+    def _integrate_net(self, pts: np.ndarray, sensor_net: np.ndarray, stamp, returns=None) -> dict:
         """Bin, allocate, encode, decode and publish network-frame points pts [N,3] float32 (the
-        sample: the encoder's input); returns [M,3]: every measured point of the frame (default: pts),
-        whose voxels are never called free and whose nodes are hits. Misses: by projection into view
-        (depth, units per m, intrinsics, T_cam_net) for a depth frame, else along the rays to pts."""
+        sample: the encoder's input and the rays of the misses); returns [M,3]: every measured point
+        of the frame (default: pts), whose voxels are never called free and whose nodes are hits."""
         cfg = self.config
         t0 = time.perf_counter()
         if pts.shape[0]:
@@ -240,7 +234,9 @@ class Edge:
         m = self.map  # read without the query lock: only this (writer) thread mutates it
         # the node evidence reads the map's hash table and evidence index and writes only its scratch,
         # which neither the encoder nor accumulate touch: it runs beside them, collected before the decode
-        evidence = (self._helper.submit(_timed, self._frame_evidence, returns, pts, sensor_net, view)
+        evidence = (self._helper.submit(_timed, nm.frame_evidence, returns, pts, sensor_net, self._origin,
+                                        self._spacing, self._n, m.table_keys, m.table_slots, m.ev, m.ev_scratch,
+                                        m.ev_touched, cfg.evidence_miss_margin_m, MAX_NODES_PER_RAY)
                     if cfg.measured_nodes_occupied else None)
         try:
             t0 = time.perf_counter()
@@ -262,20 +258,6 @@ class Edge:
         self._last_stamp = stamp
         return {"points": int(pts.shape[0]), "voxels_encoded": int(keys.shape[0] + p_keys.shape[0]),
                 "voxels_decoded": decoded, "voxels_observed": int(carve_keys.shape[0])}
-
-    def _frame_evidence(self, returns, pts, sensor_net, view) -> np.ndarray:
-        """The frame's node codes into the map's scratch (helper thread); the evidence entries touched."""
-        cfg, m = self.config, self.map
-        touched = nm.frame_evidence(returns, pts if view is None else pts[:0], sensor_net, self._origin, self._spacing,
-                                    self._n, m.table_keys, m.table_slots, m.ev, m.ev_scratch, m.ev_touched,
-                                    cfg.evidence_miss_margin_m, MAX_NODES_PER_RAY)
-        if view is None:
-            return touched
-        depth, units, K, T_cam_net = view
-        seen = nm.projective_evidence(depth, units, K.fx, K.fy, K.cx, K.cy, T_cam_net, cfg.depth_min_m, cfg.depth_max_m,
-                                      self._origin, self._spacing, self._n, m.ev_keys, m.n_ev, m.ev_scratch,
-                                      m.ev_touched, cfg.evidence_miss_margin_m)
-        return np.union1d(touched, seen)
 
     def _encode_into(self, keys, crop_pts, crop_index, dense) -> None:
         """Encode the crops of voxels keys [B] (points crop_pts [M,3] float32, crop_index [M]) and add

@@ -223,37 +223,3 @@ def test_frame_evidence():
     assert c.n_ev == 1 and np.array_equal(c.evidence[c.ev[0]], m.evidence[m.ev[1]]) and c.ev[1] == -1
     assert np.array_equal(c.block_max[0], m.block_max[1])
 
-
-def test_projective_evidence():
-    """projective_evidence: each node of an evidence voxel in the view is a miss where it lies more than
-    the margin in front of the depth its centre projects onto, seen within it, nothing behind the surface,
-    beside the image, on invalid pixels or in voxels outside the frustum (numpy reference)."""
-    from nbx_edge.neural_map import CODE_MISS, CODE_SEEN, projective_evidence
-
-    n, t = 5, 0.2
-    origin = np.zeros(3)
-    m = NeuralMap(n)
-    vox = np.array([[0, 0, 1], [0, 0, 2], [-1, 0, 1], [0, -1, 2], [9, 0, 1], [0, 0, -3]])
-    m.allocate_evidence(m.allocate(G.pack_keys(vox)))
-    H, W, f, c = 30, 40, 30.0, (19.5, 14.5)
-    depth = np.full((H, W), 2100, np.uint16)  # a wall at z = 2.1 m (camera = network frame)
-    depth[:, :5] = 0                          # invalid pixels
-    depth[20:, :] = 1300                      # a nearer step
-    margin = 0.35
-    touched = projective_evidence(depth, 1000.0, f, f, c[0], c[1], np.eye(4), 0.0, 3.0, origin, t, n, m.ev_keys,
-                                  m.n_ev, m.ev_scratch, m.ev_touched, margin)
-    assert touched.tolist() == [0, 1, 2, 3]   # voxel (9,0,1) is beside the view, (0,0,-3) behind the camera
-    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    for e in range(m.n_ev):
-        p = origin + (vox[e] * n + g) * t
-        ok = p[:, 2] > 1e-6
-        u = np.floor(f * p[:, 0] / np.where(ok, p[:, 2], 1) + c[0] + 0.5).astype(int)
-        v = np.floor(f * p[:, 1] / np.where(ok, p[:, 2], 1) + c[1] + 0.5).astype(int)
-        ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        zp = np.zeros(len(p))
-        zp[ok] = depth[v[ok], u[ok]] / 1000.0
-        ok &= (zp > 0) & (zp < 3.0) & (p[:, 2] < zp - t / 2)
-        ref = np.where(ok, np.where(p[:, 2] < zp - margin, CODE_MISS, CODE_SEEN), 0)
-        assert np.array_equal(m.ev_scratch[e].reshape(-1), ref), e
-    assert {CODE_MISS, CODE_SEEN} <= set(m.ev_scratch[0].ravel().tolist())
-    assert not m.ev_scratch[4:].any()
