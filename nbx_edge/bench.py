@@ -9,8 +9,8 @@ frame is integrated once on a throw-away map (numba compilation, session warm-up
 Figures: encode_fps = frames / (sampling + binning + allocation + encoder time); decode_voxels_per_s
 = voxels decoded / (fusion + decoder time); overall_fps = frames / wall time of integrate();
 is_free_us_p50/p99 over single is_free calls (1 m segments, radius 0.3 m, random in the mapped
-box, from Python; nearly all are blocked), is_free_true_us_p50/p99 over known-free ones (every node
-checked); per-stage mean ms per frame. The machine load (os.getloadavg) is recorded,
+box, from Python; nearly all are blocked), is_free_true_us_p50/p99 over known-free 0.5 m ones at
+radius 0.1 m (every node checked); per-stage mean ms per frame. The machine load (os.getloadavg) is recorded,
 as is an fp32 baseline on the same frames in the same run when int8 is benchmarked, and the
 process CPU time per frame (overall_fps_upper_estimate_unloaded = cpu_count / CPU s per frame: an
 upper-bound estimate of the unloaded figure, not a measurement).
@@ -189,18 +189,19 @@ def _query_figures(edge, n: int = 2000, seed: int = 0) -> dict:
 
 
 def _free_segment_latencies(edge, free_points, rng, n: int) -> np.ndarray:
-    """Single is_free latencies (us) of up to n 1 m segments (radius 0.3 m) that are known free: every
-    node is checked, the slowest answer. Candidates start at known-free points [K,3] (map frame)."""
+    """Single is_free latencies (us) of up to n 0.5 m segments (radius 0.1 m) that are known free: every
+    node is checked, the slowest answer. Candidates start at known-free points [K,3] (map frame); free
+    space is known only where rays passed (node evidence), so longer, wider ones are rarely free."""
     if not len(free_points):
         return np.zeros(0)
-    a = free_points[rng.integers(0, len(free_points), 100 * n)]  # about 1% of them answer free on Redwood
+    a = free_points[rng.integers(0, len(free_points), 100 * n)]
     d = rng.normal(size=a.shape)
-    segs = np.stack([a, a + d / np.linalg.norm(d, axis=1, keepdims=True)], 1)
-    segs = segs[edge.is_free_batch(segs, radius=0.3)][:n]
+    segs = np.stack([a, a + 0.5 * d / np.linalg.norm(d, axis=1, keepdims=True)], 1)
+    segs = segs[edge.is_free_batch(segs, radius=0.1)][:n]
     lat = np.empty(len(segs))
     for i, s in enumerate(segs):
         t0 = time.perf_counter_ns()
-        edge.is_free(s, radius=0.3)
+        edge.is_free(s, radius=0.1)
         lat[i] = (time.perf_counter_ns() - t0) / 1e3
     return lat
 

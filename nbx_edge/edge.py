@@ -229,7 +229,7 @@ class Edge:
             carve_slots = self.map.allocate(carve_keys)
             dense = self.map.allocate_dense(enc_slots)
             if cfg.measured_nodes_occupied:
-                self.map.allocate_evidence(np.concatenate([hit_slots, enc_slots]))
+                self.map.allocate_evidence(np.concatenate([hit_slots, enc_slots, carve_slots]))
         self._tick("allocate", t0)
         m = self.map  # read without the query lock: only this (writer) thread mutates it
         # the node evidence reads the map's hash table and evidence index and writes only its scratch,
@@ -525,7 +525,7 @@ class Edge:
             # saved before cell weights: built with the plain mean, every weight 1, weight_sum = count
             a["weight_sum"] = np.ascontiguousarray(np.broadcast_to(
                 a["count"].astype(np.float32)[:, None, None, None], (a["count"].shape[0], *m.weight_sum.shape[1:])))
-        if "evidence" not in a and "dense_keys" in a and "logits" in a:
+        if "evidence" not in a and all(k in a for k in ("dense_keys", "logits", "dense", "qstate")):
             try:
                 a.update(_evidence_of_measured_nodes(a, self.config.evidence_hit_logodds))
             except ValueError as e:
@@ -558,6 +558,7 @@ class Edge:
             "voxels_decoded_total": self._voxels_decoded_total,
             "voxels_evicted_total": self._voxels_evicted_total, **counts,
             "map_bytes": nbytes, "bytes_per_encoded_voxel": self.map.bytes_per_encoded_voxel(),
+            "pending_voxels": len(self._pending), "pending_points": self._pending.n_points(),
             "tau_occ": self.tau_occ, "last_stamp": self._last_stamp,
             "stage_ms_total": {k: 1e3 * v for k, v in self._time_s.items()},
             "stage_calls": dict(self._time_n),

@@ -15,7 +15,8 @@ init, growth, compaction and snapshots):
   (N_v), ``weight_sum`` float32 [6,6,6] (per latent cell, the sum of the frames' weights, see
   latent_cell_weights; = count for the plain mean), ``dirty`` bool, decoded ``logits`` int16 [n,n,n]
   indexed [kx,ky,kz] (fixed point 1/1024, rounded up towards occupied: error < 1e-3);
-- per evidence entry (every voxel that held a return or was encoded): ``evidence`` int8 [n,n,n],
+- per evidence entry (with EdgeConfig.measured_nodes_occupied, every allocated voxel: crossed by a
+  ray, holding a return or encoded): ``evidence`` int8 [n,n,n],
   the node's clamped log-odds from this sensor's rays (EV_UNSEEN: no ray reached it), and the
   writer's per-frame scratch ``ev_scratch`` uint8 [n,n,n] and ``ev_touched`` uint8 (zero between frames).
 
@@ -26,7 +27,7 @@ ray's return, where the node only becomes seen (L = 0 if it was unseen). L is cl
 [EV_MIN, 3 hit_logodds].
 
 What queries read (queries.py), per node of voxel s:
-- s absent -> UNKNOWN; qstate FREE (crossed by rays, no return, never encoded) -> FREE;
+- s absent -> UNKNOWN; qstate FREE (crossed by rays, no return, never encoded) without evidence -> FREE;
 - with evidence: L unseen -> UNKNOWN; L > 0 -> OCCUPIED; L <= -k with k =
   EdgeConfig.evidence_clears_net_misses > 0 -> FREE; else the decoded net decides where the voxel is
   decoded (P_occ >= tau_occ -> OCCUPIED, else FREE) and evidence alone (FREE) where not;
@@ -643,9 +644,8 @@ class NeuralMap:
     def entry_bytes(self) -> dict:
         """Bytes of one entry of each kind (slot, dense, evidence), every array of the layout."""
         out = dict.fromkeys(self.KINDS, 0)
-        for name, (kind, dtype, shape, _) in self.layout().items():
-            if name != "raw_ext" or self.band_nodes >= 0:
-                out[kind] += int(np.dtype(dtype).itemsize * np.prod(shape, dtype=np.int64))
+        for kind, dtype, shape, _ in self.layout().values():
+            out[kind] += int(np.dtype(dtype).itemsize * np.prod(shape, dtype=np.int64))
         return out
 
     def bytes_per_encoded_voxel(self) -> int:

@@ -21,12 +21,13 @@ class PendingPoints:
         self.max_age_frames = int(max_age_frames)
         self._points: dict[int, np.ndarray] = {}
         self._frame: dict[int, int] = {}
+        self._n_points = 0  # kept as a count, so other threads may read it while the writer adds
 
     def __len__(self) -> int:
         return len(self._points)
 
     def n_points(self) -> int:
-        return sum(p.shape[0] for p in self._points.values())
+        return self._n_points
 
     def add(self, keys: np.ndarray, points: np.ndarray, crop_index: np.ndarray, frame: int) -> None:
         """Append points [M,3] to the voxels keys[crop_index] ([K] keys, crop_index [M] in 0..K-1)."""
@@ -37,14 +38,16 @@ class PendingPoints:
             if not new.shape[0]:
                 continue
             old = self._points.get(key)
-            both = new if old is None else np.concatenate([old, new])
-            self._points[key] = both[-self.max_points:]
+            both = (new if old is None else np.concatenate([old, new]))[-self.max_points:]
+            self._n_points += both.shape[0] - (0 if old is None else old.shape[0])
+            self._points[key] = both
             self._frame[key] = frame
 
     def discard(self, keys) -> None:
         for key in np.asarray(keys).tolist():
-            self._points.pop(key, None)
-            self._frame.pop(key, None)
+            if key in self._points:
+                self._n_points -= self._points.pop(key).shape[0]
+                del self._frame[key]
 
     def take_ready(self, threshold_points: float, frame: int):
         """Remove and return the voxels holding more than threshold_points points: (keys [R] int64
@@ -53,9 +56,8 @@ class PendingPoints:
         for key in [k for k, f in self._frame.items() if frame - f > self.max_age_frames]:
             self.discard([key])
         ready = sorted(k for k, p in self._points.items() if p.shape[0] > threshold_points)
-        pts = [self._points.pop(k) for k in ready]
-        for k in ready:
-            del self._frame[k]
+        pts = [self._points[k] for k in ready]
+        self.discard(ready)
         if not ready:
             return np.empty(0, np.int64), np.empty((0, 3), np.float32), np.empty(0, np.int64)
         idx = np.repeat(np.arange(len(ready)), [p.shape[0] for p in pts])

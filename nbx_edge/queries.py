@@ -37,12 +37,12 @@ def _local_state(maps, s, x, y, z, thr_q):
     not decoded, -inf in a free voxel). The rules are neural_map's module docstring."""
     table_keys, table_slots, qstate, dense, ev, logits, evidence, block_max, voxel_max, ev_clear = maps
     q = qstate[s]
-    if q == VOXEL_FREE:
+    e = ev[s]
+    if q == VOXEL_FREE and e < 0:
         return FREE, -np.inf
     decoded = q == VOXEL_DECODED
     lq = logits[dense[s], x, y, z] if decoded else np.int16(0)
     lg = np.float64(lq) / LOGIT_SCALE if decoded else np.nan
-    e = ev[s]
     if e >= 0:
         L = evidence[e, x, y, z]
         if L == EV_UNSEEN:
@@ -208,7 +208,6 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
     vox_lo = np.empty(3, np.int64)
     kmin = np.empty(3, np.int64)
     kmax = np.empty(3, np.int64)
-    nb = (n + BLOCK - 1) // BLOCK
     for v0 in range(gmin[0] // n, gmax[0] // n + 1):
         for v1 in range(gmin[1] // n, gmax[1] // n + 1):
             for v2 in range(gmin[2] // n, gmax[2] // n + 1):
@@ -222,7 +221,7 @@ def _is_free_piece(maps, a, b, radius, unknown_is_free, origin, spacing, n, thr_
                     continue
                 s = hash_lookup(table_keys, table_slots, pack_key(v0, v1, v2))
                 q = qstate[s] if s >= 0 else np.uint8(0)
-                if q == VOXEL_FREE:
+                if q == VOXEL_FREE and ev[s] < 0:
                     continue
                 if s < 0 or (q != VOXEL_DECODED and ev[s] < 0):  # unknown voxel
                     if unknown_is_free:
