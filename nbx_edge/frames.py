@@ -59,7 +59,7 @@ RIGID_TOL = 5e-3  # largest |R R^T - I| entry a rigid transform may have (real p
 def rigid_transform(T, name: str = "transform", tol: float = RIGID_TOL) -> np.ndarray:
     """T as a float64 [4,4] rigid transform: finite, last row 0 0 0 1, a rotation part within tol of
     orthonormal with det +1, which is replaced by the nearest rotation (SVD; rounding in text files and
-    float32 sources). ValueError naming `name` and the size of the error otherwise."""
+    float32 sources) unless it is orthonormal to 1e-12 already. ValueError naming `name` and the size of the error otherwise."""
     T = np.array(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
@@ -70,8 +70,9 @@ def rigid_transform(T, name: str = "transform", tol: float = RIGID_TOL) -> np.nd
     if err > tol or np.linalg.det(R) <= 0:
         raise ValueError(f"{name} must be a rigid transform: its rotation is off orthonormal by {err:.2g} "
                          f"(at most {tol:g} is accepted) and has determinant {np.linalg.det(R):.3g}")
-    U, _, Vt = np.linalg.svd(R)
-    T[:3, :3] = U @ Vt
+    if err > 1e-12:  # orthonormal to rounding: kept bit for bit (files round-trip exactly)
+        U, _, Vt = np.linalg.svd(R)
+        T[:3, :3] = U @ Vt
     return T
 
 
