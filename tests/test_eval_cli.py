@@ -35,8 +35,12 @@ def test_quick_on_simulated_flight(tmp_path, random_models_dir):
     assert tsdf0["accuracy_m"] < 0.02 and tsdf0["recall"] > 0.6          # exact sim GT, clean poses, 6 frames
     assert tsdf75["recall"] < tsdf0["recall"]                              # pose noise erodes the TSDF
     assert tsdf0["false_free_rate"] < 0.1
+    for x in rows:  # what a map claims about space no ray reached, and thin obstacles (a sim: exact geometry)
+        assert x["hidden_segments"] > 0 and 0.0 <= x["hidden_free_share"] <= 1.0
+        assert x["thin_pieces"] is None or 0.0 <= x["thin_blocked_share"] <= 1.0
     table = (out / "table.md").read_text()
     assert "Left: TSDF (0.04 m). Right: nbx-edge (1 m)." in table and "| 0.075 |" in table
+    assert "## Unobserved space and thin structure (radius 0)" in table
     for png in ("recall_vs_sigma.png", "safety_vs_sigma.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
 

@@ -49,3 +49,41 @@ def test_safety_rates_counts():
     assert (r0["false_free_rate"], r0["false_blocked_rate"]) == (0.5, 0.5)     # 2 collide, 2 free
     assert (r2["false_free_rate"], r2["false_blocked_rate"]) == (0.0, 0.0)     # 1 collides, 3 free
     assert s["false_free_rate"] == pytest.approx(1 / 3) and s["false_blocked_rate"] == pytest.approx(1 / 5)
+
+
+@pytest.fixture(scope="module")
+def sim_seq():
+    from nbx_edge.eval.sequences import sim_sequence
+
+    return sim_sequence(7, 12)
+
+
+def test_points_in_front_are_observed_free_and_hidden_segments_are_not(sim_seq):
+    from nbx_edge.eval.safety import hidden_segments, observed_free, points_on_camera_rays
+
+    rng = np.random.default_rng(0)
+    front = points_on_camera_rays(sim_seq, 300, (0.1, 0.5), rng)
+    assert front.shape == (300, 3) and observed_free(sim_seq, front).all()
+    behind = points_on_camera_rays(sim_seq, 300, (0.3, 0.8), rng, behind=True)
+    assert observed_free(sim_seq, behind).mean() < 0.5  # most space behind a surface is seen by no frame
+    segs = hidden_segments(sim_seq, 200, rng)
+    assert segs.shape == (200, 2, 3) and np.allclose(np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1), 0.1)
+    for p in (segs[:, 0], segs[:, 1], segs.mean(1)):
+        assert not observed_free(sim_seq, p).any()
+
+
+def test_thin_pieces_are_the_observed_thin_primitives(sim_seq):
+    from nbx_edge.eval.safety import THIN_MAX_DIAMETER_M, thin_blocked_share, thin_pieces
+
+    pieces, lengths = thin_pieces(sim_seq)
+    thin = [t for t in sim_seq.scene.thin_structures if t.diameter_m < THIN_MAX_DIAMETER_M]
+    assert len(pieces) > 10 and np.all(lengths <= 0.1 + 1e-9) and np.all(lengths > 0)
+    # every piece lies on the axis of one of those primitives
+    for a, b in pieces[:: max(1, len(pieces) // 20)]:
+        on = [np.linalg.norm(np.cross(t.b - t.a, a - t.a)) / np.linalg.norm(t.b - t.a) < 1e-9 and
+              np.linalg.norm(np.cross(t.b - t.a, b - t.a)) / np.linalg.norm(t.b - t.a) < 1e-9 for t in thin]
+        assert any(on)
+    assert thin_blocked_share(np.ones(len(pieces), bool), lengths) == pytest.approx(1.0)
+    half = np.arange(len(pieces)) % 2 == 0
+    assert thin_blocked_share(half, lengths) == pytest.approx(lengths[half].sum() / lengths.sum())
+    assert thin_pieces(type(sim_seq)(**{**vars(sim_seq), "scene": None})) is None

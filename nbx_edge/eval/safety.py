@@ -37,8 +37,10 @@ class SafetyConfig:
     seed: int = 0
 
 
-def free_points_near_surfaces(seq: EvalSequence, n: int, offset_range_m, rng, depth_max_m: float = 3.0) -> np.ndarray:
-    """n world points [n,3] on clean camera rays, offset_range_m in front of the measured surface."""
+def points_on_camera_rays(seq: EvalSequence, n: int, offset_range_m, rng, behind: bool = False,
+                          depth_max_m: float = 3.0) -> np.ndarray:
+    """n world points [n,3] on clean camera rays (frames and pixels drawn at random), offset_range_m in
+    front of the measured surface (at most 0.9 of the range), or behind it."""
     out = []
     per_frame = max(1, int(np.ceil(n / len(seq))))
     for k in rng.permutation(len(seq)):
@@ -47,8 +49,8 @@ def free_points_near_surfaces(seq: EvalSequence, n: int, offset_range_m, rng, de
             continue
         p = p[rng.choice(len(p), size=min(per_frame, len(p)), replace=False)]
         r = np.linalg.norm(p, axis=1)
-        back = np.minimum(rng.uniform(*offset_range_m, size=len(p)), 0.9 * r)
-        p = p * ((r - back) / r)[:, None]
+        off = rng.uniform(*offset_range_m, size=len(p))
+        p = p * (((r + off) if behind else (r - np.minimum(off, 0.9 * r))) / r)[:, None]
         T = seq.T_world_cam[k]
         out.append(p @ T[:3, :3].T + T[:3, 3])
     if not out:
@@ -60,7 +62,7 @@ def free_points_near_surfaces(seq: EvalSequence, n: int, offset_range_m, rng, de
 def make_segments(seq: EvalSequence, ground_truth, config: SafetyConfig = SafetyConfig()) -> dict:
     """{radius_m: segments [n_segments,2,3]} (see the module docstring); fixed by config.seed."""
     rng = np.random.default_rng(config.seed)
-    pool = free_points_near_surfaces(seq, 6 * config.n_segments, config.surface_offset_range_m, rng)
+    pool = points_on_camera_rays(seq, 6 * config.n_segments, config.surface_offset_range_m, rng)
     pool_clear = ground_truth.clearance(np.repeat(pool[:, None], 2, axis=1))
     lo, hi = config.length_range_m
     out = {}
@@ -181,20 +183,7 @@ def hidden_segments(seq: EvalSequence, n: int, rng, behind_range_m=(0.3, 0.8), l
     solids), with start, middle and end all unobserved (observed_free false)."""
     out, got = [], 0
     for _ in range(20):
-        p = []
-        per_frame = max(1, int(np.ceil(4 * n / len(seq))))
-        for k in rng.permutation(len(seq)):
-            c = camera_points(seq.depth_mm[k], seq.intrinsics, stride=2, depth_max_m=depth_max_m)
-            if len(c) == 0:
-                continue
-            c = c[rng.choice(len(c), size=min(per_frame, len(c)), replace=False)]
-            r = np.linalg.norm(c, axis=1)
-            c = c * ((r + rng.uniform(*behind_range_m, size=len(c))) / r)[:, None]
-            T = seq.T_world_cam[k]
-            p.append(c @ T[:3, :3].T + T[:3, 3])
-        if not p:
-            break
-        a = np.concatenate(p)
+        a = points_on_camera_rays(seq, 4 * n, behind_range_m, rng, behind=True, depth_max_m=depth_max_m)
         d = rng.normal(size=a.shape)
         b = a + length_m * d / np.linalg.norm(d, axis=1, keepdims=True)
         keep = ~(observed_free(seq, a) | observed_free(seq, b) | observed_free(seq, 0.5 * (a + b)))
@@ -202,4 +191,4 @@ def hidden_segments(seq: EvalSequence, n: int, rng, behind_range_m=(0.3, 0.8), l
         got += int(keep.sum())
         if got >= n:
             break
-    return np.concatenate(out)[:n] if out else np.zeros((0, 2, 3))
+    return np.concatenate(out)[:n]
