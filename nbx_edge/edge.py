@@ -138,14 +138,20 @@ class Edge:
                        self._n, self._thr_q)
 
     # --- integration ----------------------------------------------------------------------------
-    def integrate(self, depth: np.ndarray, T_map_cam: np.ndarray, intrinsics: Intrinsics, stamp=None) -> dict:
+    def integrate(self, depth: np.ndarray, T_map_cam: np.ndarray, intrinsics, stamp=None) -> dict:
         """Fuse one depth frame: [H,W] uint16 (units of 1/depth_units_per_m m) or float metres.
 
+        intrinsics: an Intrinsics, a mapping (width, height, fx, fy, cx, cy) or a 3x3 K for this
+        frame's size (Intrinsics.of).
         T_map_cam [4,4]: camera optical -> map frame. Samples sampling_ratio of the valid pixels
         within (depth_min_m, depth_max_m), seeded per frame. Returns a small per-frame report.
         """
         cfg = self.config
         depth = np.asarray(depth)
+        if depth.ndim == 2:
+            intrinsics = Intrinsics.of(intrinsics, depth.shape)
+        elif not isinstance(intrinsics, Intrinsics):
+            raise ValueError(f"depth must be a 2-D [H,W] image, got shape {depth.shape}")
         if depth.ndim != 2 or depth.shape != (intrinsics.height, intrinsics.width):
             raise ValueError(f"depth must be [{intrinsics.height},{intrinsics.width}] to match the intrinsics, "
                              f"got shape {depth.shape}")

@@ -158,11 +158,30 @@ def test_bad_input_is_refused_and_loses_nothing(edge, sim):
         edge.integrate(f.depth_mm, f.T_world_cam * 2, intr)
     with pytest.raises(ValueError, match="finite"):
         edge.integrate_points(np.array([[0, 0, np.nan]]), np.zeros(3))
+    for bad in (None, (intr.fx, intr.fy, intr.cx, intr.cy), {"fx": 1.0}):  # TypeError naming intrinsics
+        with pytest.raises(TypeError, match="intrinsics"):
+            edge.integrate(f.depth_mm, f.T_world_cam, bad)
+    with pytest.raises(ValueError, match="pinhole"):
+        edge.integrate(f.depth_mm, f.T_world_cam, [[intr.fx, 1.0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]])
+    with pytest.raises(ValueError, match="2-D"):
+        edge.integrate(f.depth_mm.ravel(), f.T_world_cam, intr.matrix)
     with pytest.raises(ValueError, match="segment"):
         edge.is_free(np.zeros((3, 3)))
     with pytest.raises(ValueError, match="radius"):
         edge.is_free(np.zeros((2, 3)), radius=-1)
     assert edge.stats()["frames"] == before["frames"] and edge.stats()["voxels_allocated"] == before["voxels_allocated"]
+
+
+def test_intrinsics_as_a_mapping_or_a_matrix_give_the_same_map(nets, sim):
+    """Edge.integrate takes an Intrinsics, a mapping of its fields or a 3x3 K (the size from the frame)."""
+    _, intr, frames = sim
+    maps = []
+    for k in (intr, intr.as_dict(), intr.matrix, intr.matrix.tolist()):
+        e = Edge(EdgeConfig(map_frame="enu"), models=nets)
+        e.integrate(frames[0].depth_mm, frames[0].T_world_cam, k)
+        maps.append(e.map.snapshot())
+    for m in maps[1:]:
+        assert m.keys() == maps[0].keys() and all(np.array_equal(m[k], maps[0][k]) for k in m)
 
 
 def test_unsampled_returns_are_never_free(nets):
