@@ -111,14 +111,9 @@ class EdgeConfig:
         _check_bool("carve_free_space", self.carve_free_space)
         _check_bool("measured_nodes_occupied", self.measured_nodes_occupied)
         _check_bool("accumulate_below_threshold", self.accumulate_below_threshold)
-        if not isinstance(self.evidence_hit_logodds, int) or isinstance(self.evidence_hit_logodds, bool) \
-                or not 1 <= self.evidence_hit_logodds <= 40:
-            raise ConfigError(f"evidence_hit_logodds must be an integer in [1, 40], got {self.evidence_hit_logodds!r}")
+        _check_int("evidence_hit_logodds", self.evidence_hit_logodds, 1, 40)
         _check_range("evidence_miss_margin_m", self.evidence_miss_margin_m, 0.0, 10.0)
-        if not isinstance(self.evidence_clears_net_misses, int) or isinstance(self.evidence_clears_net_misses, bool) \
-                or not 0 <= self.evidence_clears_net_misses <= EVIDENCE_FLOOR_MISSES:
-            raise ConfigError(f"evidence_clears_net_misses must be an integer in [0, {EVIDENCE_FLOOR_MISSES}], "
-                              f"got {self.evidence_clears_net_misses!r}")
+        _check_int("evidence_clears_net_misses", self.evidence_clears_net_misses, 0, EVIDENCE_FLOOR_MISSES)
         if self.boundary_interpolation and self.input_size_m <= self.voxel_size_m:
             raise ConfigError("boundary_interpolation needs input_size_m > voxel_size_m")
         _check_range("depth_min_m", self.depth_min_m, 0.0, 100.0)
@@ -217,6 +212,11 @@ class EdgeConfig:
 def _check_bool(name, v):
     if not isinstance(v, bool):
         raise ConfigError(f"{name} must be true or false, got {v!r}")
+
+
+def _check_int(name, v, lo, hi):
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {v!r}")
 
 
 def _check_range(name, v, lo, hi, low_open=False, high_open=False):

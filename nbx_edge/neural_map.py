@@ -522,18 +522,14 @@ class NeuralMap:
         gidx = np.empty(0, np.int64) if grids_idx is None else np.asarray(grids_idx, np.int64)
         g_slots = self.slots_of(self.dense_keys[gidx])
         slots = np.union1d(self.slots_of(self.ev_keys[ents]), g_slots)
-        e, d = self.ev[slots].astype(np.int64), self.dense[slots].astype(np.int64)
-        shape = (len(slots), self.n, self.n, self.n)
-        evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.full(shape, EV_UNSEEN, np.int8)
+        evid, has_evidence, lg, has_logits = self._cull_inputs(slots)
         if ents.size:
             evid[np.searchsorted(slots, self.slots_of(self.ev_keys[ents]))] = rows
-        lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros(shape, np.int16)
-        has_logits = self.qstate[slots] == VOXEL_DECODED
         if gidx.size:
             where = np.searchsorted(slots, g_slots)
             lg[where] = grids
             has_logits[where] = True
-        bm, vm = cull_summary(evid, e >= 0, lg, has_logits, self.nb, self.ev_clear[0])
+        bm, vm = cull_summary(evid, has_evidence, lg, has_logits, self.nb, self.ev_clear[0])
         return {"ev_entries": ents, "ev_rows": rows, "grids_idx": gidx, "grids": grids, "slots": slots,
                 "block_max": bm, "voxel_max": vm}
 
@@ -620,16 +616,21 @@ class NeuralMap:
         self.ev_touched[: self.n_ev] = 0
         self.refresh_culls(np.arange(self.n_slots))
 
-    def refresh_culls(self, slots: np.ndarray) -> None:
-        """Recompute block_max / voxel_max of slots from the stored evidence and logits."""
-        if len(slots):
-            e, d = self.ev[slots].astype(np.int64), self.dense[slots].astype(np.int64)
-            evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.zeros((len(slots), self.n, self.n, self.n),
-                                                                               np.int8)
-            lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros((len(slots), self.n, self.n, self.n),
-                                                                              np.int16)
-            self.block_max[slots], self.voxel_max[slots] = cull_summary(
-                evid, e >= 0, lg, self.qstate[slots] == VOXEL_DECODED, self.nb, self.ev_clear[0])
+    def _cull_inputs(self, slots: np.ndarray):
+        """Copies of the stored (evidence [S,n,n,n], has_evidence [S], logits [S,n,n,n], decoded [S]) of slots."""
+        e, d = self.ev[slots].astype(np.int64), self.dense[slots].astype(np.int64)
+        shape = (len(slots), self.n, self.n, self.n)
+        evid = self.evidence[np.maximum(e, 0)] if self.n_ev else np.full(shape, EV_UNSEEN, np.int8)
+        lg = self.logits[np.maximum(d, 0)] if self.n_dense else np.zeros(shape, np.int16)
+        return evid, e >= 0, lg, self.qstate[slots] == VOXEL_DECODED
+
+    def refresh_culls(self, slots: np.ndarray, batch: int = 256) -> None:
+        """Recompute block_max / voxel_max of slots from the stored evidence and logits (batch slots at
+        a time: the copies take about 47 KB per slot)."""
+        slots = np.asarray(slots, np.int64)
+        for i in range(0, len(slots), batch):
+            s = slots[i:i + batch]
+            self.block_max[s], self.voxel_max[s] = cull_summary(*self._cull_inputs(s), self.nb, self.ev_clear[0])
 
     # --- introspection --------------------------------------------------------------------------
     def state_counts(self) -> dict:

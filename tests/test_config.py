@@ -40,6 +40,9 @@ def test_paper_other_settings_and_boundary_interpolation():
     ({"tau_occ": 1.0}, "tau_occ"), ({"map_frame": "nwu"}, "map_frame"),
     ({"T_net_map": np.diag([1.0, 1.0, -1.0, 1.0])}, "T_net_map"), ({"model_precision": "fp16"}, "model_precision"),
     ({"lattice_origin_net_m": (0, 0)}, "lattice_origin_net_m"), ({"boundary_interpolation": "yes"}, "boundary"),
+    ({"evidence_hit_logodds": 0}, "evidence_hit_logodds"), ({"evidence_hit_logodds": True}, "evidence_hit_logodds"),
+    ({"evidence_clears_net_misses": 5}, r"evidence_clears_net_misses must be an integer in \[0, 4\]"),
+    ({"evidence_miss_margin_m": -0.1}, "evidence_miss_margin_m"), ({"accumulate_below_threshold": 1}, "accumulate"),
 ])
 def test_invalid_values_are_named(kw, word):
     with pytest.raises(ConfigError, match=word):

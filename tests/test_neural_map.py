@@ -219,6 +219,9 @@ def test_frame_evidence():
     rows = evidence_rows(ev3, sc3, flags, np.zeros(1, np.int64), 2)
     assert rows[0, :, 0, 0].tolist() == [2, 2, 6, 6, -1, 2, -4, 0, 1, 1] and not sc3.any() and not flags.any()
     assert np.all(rows[0, :, 1:] == 7)
+    bm, vm = m.block_max[:3].copy(), m.voxel_max[:3].copy()  # published culls = rebuilt ones, in any batches
+    m.refresh_culls(np.arange(3), batch=1)
+    assert np.array_equal(bm, m.block_max[:3]) and np.array_equal(vm, m.voxel_max[:3])
     c = m.compacted(np.array([False, True, True]))
     assert c.n_ev == 1 and np.array_equal(c.evidence[c.ev[0]], m.evidence[m.ev[1]]) and c.ev[1] == -1
     assert np.array_equal(c.block_max[0], m.block_max[1])
